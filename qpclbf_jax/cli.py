@@ -1,0 +1,53 @@
+"""The `qpclbf` command: run a shipped scenario (or a scenario file) and write its results."""
+
+import argparse
+import sys
+
+
+def _enable_x64():
+    import jax
+
+    # Experiments run in float64 (STYLE.md §4); the library itself never changes this setting.
+    jax.config.update("jax_enable_x64", True)
+
+
+def main(argv=None) -> int:
+    """Entry point of `qpclbf`."""
+    parser = argparse.ArgumentParser(prog="qpclbf", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+    run = sub.add_parser("run", help="run a scenario and write <out>/<name>.json plus PNG figures")
+    run.add_argument("scenario", help="a shipped scenario name (see `qpclbf list`) or a path to a .toml file")
+    run.add_argument("--out", default="results", help="output folder (default: ./results)")
+    run.add_argument("--quick", action="store_true", help="reduced horizon and grid, for smoke tests")
+    run.add_argument("--float32", action="store_true", help="run in float32 instead of float64")
+    run.add_argument("--quiet", action="store_true", help="no progress messages")
+    sub.add_parser("list", help="list the shipped scenarios")
+    check = sub.add_parser("check", help="validate a scenario file without running it")
+    check.add_argument("scenario")
+    args = parser.parse_args(argv)
+
+    from .experiments import Progress, available_scenarios, load_scenario, run_scenario
+
+    if args.command == "list":
+        for name in available_scenarios():
+            s = load_scenario(name)
+            print(f"{name:<32} {s.figure:<28} {s.title}")
+        return 0
+    try:
+        scenario = load_scenario(args.scenario)
+    except ValueError as err:
+        print(f"qpclbf: {err}", file=sys.stderr)
+        return 2
+    if args.command == "check":
+        print(f"{scenario.name}: OK ({len(scenario.variants)} variant(s), runner {scenario.runner})")
+        return 0
+    if not args.float32:
+        _enable_x64()
+    output = run_scenario(scenario, args.out, quick=args.quick, progress=Progress(enabled=not args.quiet))
+    print(output["table"])
+    print(f"\nwrote {args.out}/{scenario.name}.json and " + ", ".join(f"{args.out}/{f}" for f in output["figures"]))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

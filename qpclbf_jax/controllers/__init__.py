@@ -1,0 +1,4 @@
+"""Controllers: each one pure, with gains as traced leaves (vmappable, differentiable)."""
+
+from ._base import AbstractController as AbstractController, Diagnostics as Diagnostics
+from ._baselines_ch2 import QPCLBF as QPCLBF, QPCLF as QPCLF

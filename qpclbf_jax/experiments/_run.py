@@ -1,0 +1,219 @@
+"""Run a scenario end to end: simulate, write JSON + PNG, print a table, evaluate claims."""
+
+import dataclasses
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..sim import simulate
+from ..sweep import grid_sweep, plot_surfaces
+from ._build import build_controller, build_disturbance, build_plant, build_reference, simulate_kwargs
+from ._claims import evaluate_claims
+
+METRIC_LABELS = {
+    "rmse": "RMSEx (rad)",
+    "rmse_rate": "RMSE of velocity (rad/s)",
+    "rms_u": "RMSu (N·m)",
+    "peak_u": "peak |u| (N·m)",
+    "barrier_violation": "Δv (rad/s)",
+    "barrier_violation_integral": "∫ violation dt",
+    "saturation_fraction": "saturation fraction",
+    "relaxed_fraction": "relaxed-QP fraction",
+}
+
+
+class Progress:
+    """Minimal progress reporting: stage messages with elapsed time (to stderr by default)."""
+
+    def __init__(self, enabled: bool = True, stream=None):
+        self.enabled = enabled
+        self.stream = stream or sys.stderr
+        self.t0 = time.perf_counter()
+
+    def __call__(self, message: str):
+        """Print `message` with the elapsed time."""
+        if self.enabled:
+            print(f"[{time.perf_counter() - self.t0:7.1f} s] {message}", file=self.stream, flush=True)
+
+
+def quick_version(scenario):
+    """A reduced copy for smoke runs: horizon ≤ 5 s and at most 3 points per sweep axis."""
+    scenario = dataclasses.replace(scenario)
+    sim = dict(scenario.simulation)
+    t_final = min(sim["t_final"], 5.0)
+    steps = round(t_final / sim["dt"])
+    save_every = sim["save_every"] if steps % sim["save_every"] == 0 else 1
+    sim.update(t_final=t_final, save_every=save_every, metrics_window=[min(sim["metrics_window"][0], t_final / 2), t_final])
+    scenario.simulation = sim
+    if scenario.sweep is not None:
+        axes = {k: (v if len(v) <= 3 else [v[0], v[len(v) // 2], v[-1]]) for k, v in scenario.sweep["axes"].items()}
+        scenario.sweep = {**scenario.sweep, "axes": axes}
+    return scenario
+
+
+def _metrics_to_numpy(metrics):
+    out = {}
+    for f in dataclasses.fields(metrics):
+        value = np.asarray(getattr(metrics, f.name))
+        # Single-output/single-input metrics are reported as scalars per cell.
+        if value.ndim >= 1 and value.shape[-1] == 1 and f.name not in ("diverged", "num_samples"):
+            value = value[..., 0]
+        out[f.name] = value
+    return out
+
+
+def _environment():
+    return {"jax": jax.__version__, "python": platform.python_version(), "device": str(jax.devices()[0]),
+            "x64": bool(jax.config.jax_enable_x64), "date": time.strftime("%Y-%m-%d %H:%M:%S")}
+
+
+def run_surface(scenario, out_dir: Path, progress: Progress):
+    """The surface runner: every variant over the Δθ × Δb grid, one vmapped call each."""
+    plant0, model = build_plant(scenario.plant), build_plant(scenario.model)
+    reference = build_reference(scenario.reference)
+    disturbance = build_disturbance(scenario.disturbances)
+    kwargs = simulate_kwargs(scenario.simulation)
+    x0 = jnp.asarray(scenario.simulation["x0"])
+    axes = {k: jnp.asarray(v) for k, v in scenario.sweep["axes"].items()}
+    num_cells = int(np.prod([len(v) for v in axes.values()]))
+    steps = round(scenario.simulation["t_final"] / scenario.simulation["dt"])
+    results, timings = {}, {}
+    for i, variant in enumerate(scenario.variants):
+        controller = build_controller(variant, model, reference)
+
+        def cell(delta_theta, delta_b, controller=controller):
+            plant = plant0.perturbed(delta_theta, delta_b)
+            return simulate(plant, controller, x0, disturbance=disturbance, **kwargs).metrics
+
+        progress(f"variant {i + 1}/{len(scenario.variants)} '{variant['label']}': {num_cells} cells x {steps} steps "
+                 f"in one vmapped call (compiling, then running)...")
+        start = time.perf_counter()
+        grid = grid_sweep(cell, axes)
+        jax.block_until_ready(grid.outputs)
+        elapsed = time.perf_counter() - start
+        timings[variant["label"]] = {"seconds_including_compile": elapsed,
+                                     "sim_steps_per_second": num_cells * steps / elapsed}
+        progress(f"  done in {elapsed:.1f} s ({num_cells * steps / elapsed:,.0f} sim-steps/s incl. compile)")
+        results[variant["label"]] = _metrics_to_numpy(grid.outputs)
+    axis_values = {k: np.asarray(v) for k, v in axes.items()}
+    figures = []
+    for metric in scenario.sweep["metrics"]:
+        path = out_dir / f"{scenario.name}_{metric}.png"
+        plot_surfaces(axis_values["delta_theta"], axis_values["delta_b"],
+                      [(label, res[metric]) for label, res in results.items()],
+                      x_label="Δθ", y_label="Δb", z_label=METRIC_LABELS[metric],
+                      title=f"{scenario.title} ({scenario.figure})", path=path,
+                      log_z=metric == "rmse" and any(np.nanmax(r[metric]) / max(np.nanmin(r[metric]), 1e-12) > 50 for r in results.values()))
+        figures.append(path.name)
+    return {"axes": {k: v.tolist() for k, v in axis_values.items()}, "results": results, "timings": timings,
+            "figures": figures}
+
+
+def run_single(scenario, out_dir: Path, progress: Progress):
+    """The single-run runner: each variant once, with trajectory plots."""
+    from ._plots import plot_trajectories
+
+    plant, model = build_plant(scenario.plant), build_plant(scenario.model)
+    reference = build_reference(scenario.reference)
+    disturbance = build_disturbance(scenario.disturbances)
+    kwargs = simulate_kwargs(scenario.simulation)
+    x0 = jnp.asarray(scenario.simulation["x0"])
+    results, trajectories, timings = {}, {}, {}
+    for i, variant in enumerate(scenario.variants):
+        controller = build_controller(variant, model, reference)
+        progress(f"variant {i + 1}/{len(scenario.variants)} '{variant['label']}': simulating...")
+        start = time.perf_counter()
+        traj = simulate(plant, controller, x0, disturbance=disturbance, **kwargs)
+        jax.block_until_ready(traj)
+        timings[variant["label"]] = {"seconds_including_compile": time.perf_counter() - start}
+        results[variant["label"]] = _metrics_to_numpy(traj.metrics)
+        trajectories[variant["label"]] = traj
+    path = out_dir / f"{scenario.name}_trajectories.png"
+    plot_trajectories(scenario, trajectories, reference, path)
+    return {"results": results, "timings": timings, "figures": [path.name]}
+
+
+def _jsonable(value):
+    if isinstance(value, dict):
+        return {k: _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return _jsonable(value.tolist())
+    if isinstance(value, (np.floating, float)):
+        v = float(value)
+        return v if np.isfinite(v) else None
+    if isinstance(value, (np.integer,)):
+        return int(value)
+    if isinstance(value, np.bool_):
+        return bool(value)
+    return value
+
+
+def format_table(scenario, output) -> str:
+    """A plain-text table of the results (what the CLI prints)."""
+    lines = [f"{scenario.title} — {scenario.figure}".strip(" —"), ""]
+    if scenario.runner == "surface":
+        axes = output["axes"]
+        metrics = scenario.sweep["metrics"]
+        header = f"{'variant':<28}" + "".join(f"{METRIC_LABELS[m]:>26}" for m in metrics)
+        lines += ["min / median / max over the grid:", header]
+        for label, res in output["results"].items():
+            row = f"{label:<28}"
+            for m in metrics:
+                v = res[m]
+                row += f"{np.nanmin(v):>8.3g} /{np.nanmedian(v):>7.3g} /{np.nanmax(v):>7.3g}"
+            lines.append(row)
+        first = metrics[0]
+        for label, res in output["results"].items():
+            lines += ["", f"{METRIC_LABELS[first]} of '{label}' (rows Δθ, columns Δb):",
+                      "  Δθ\\Δb " + "".join(f"{b:>7.1f}" for b in axes["delta_b"])]
+            for i, dth in enumerate(axes["delta_theta"]):
+                lines.append(f"  {dth:>+5.1f} " + "".join(f"{res[first][i, j]:>7.3f}" for j in range(len(axes["delta_b"]))))
+    else:
+        names = ["rmse", "rmse_rate", "rms_u", "peak_u", "barrier_violation", "relaxed_fraction"]
+        lines.append(f"{'variant':<28}" + "".join(f"{METRIC_LABELS[m]:>26}" for m in names))
+        for label, res in output["results"].items():
+            lines.append(f"{label:<28}" + "".join(f"{float(np.ravel(res[m])[0]):>26.4g}" for m in names))
+    if output.get("claims"):
+        lines += ["", "claims (evaluated on our numbers):"]
+        for c in output["claims"]:
+            lines.append(f"  [{'held' if c['held'] else 'NOT held'}] {c['claim']} — {c['detail']}")
+    return "\n".join(lines)
+
+
+def run_scenario(scenario, out_dir, *, quick: bool = False, progress: Progress | None = None) -> dict:
+    """Run `scenario`, write `<name>.json` and PNGs into `out_dir`, and return the output dict.
+
+    Args:
+        scenario: A `Scenario` (see `load_scenario`).
+        out_dir: Folder for the results (created).
+        quick: Run `quick_version(scenario)` instead (≤ 5 s horizon, ≤ 3 points per axis).
+        progress: Progress reporter; a stderr one by default.
+    """
+    progress = progress or Progress()
+    if quick:
+        scenario = quick_version(scenario)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    runner = {"surface": run_surface, "single": run_single}[scenario.runner]
+    output = runner(scenario, out_dir, progress)
+    output["claims"] = evaluate_claims(scenario, output)
+    document = {
+        "scenario": {"name": scenario.name, "title": scenario.title, "figure": scenario.figure,
+                     "description": scenario.description, "source": Path(scenario.source).name, "quick": quick,
+                     "simulation": scenario.simulation, "variants": scenario.variants, "plant": scenario.plant,
+                     "model": scenario.model, "reference": scenario.reference, "disturbances": scenario.disturbances,
+                     "proposals": scenario.proposals, "thesis": scenario.thesis},
+        "environment": _environment(),
+        **output,
+    }
+    (out_dir / f"{scenario.name}.json").write_text(json.dumps(_jsonable(document), indent=1))
+    output["table"] = format_table(scenario, output)
+    return output

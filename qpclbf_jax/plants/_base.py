@@ -1,0 +1,61 @@
+"""Abstract plant interface."""
+
+import abc
+from typing import ClassVar
+
+import equinox as eqx
+from jaxtyping import Array, Float
+
+
+class AbstractPlant(eqx.Module):
+    r"""A continuous-time plant $\dot x = F(t, x, u, d)$.
+
+    Every physical parameter is a traced array leaf, so a batch of uncertain plants is one
+    `jax.vmap` over a plant PyTree, and gradients with respect to parameters exist.
+
+    `d` is the generalised disturbance (a push, a sinusoid, noise) entering the plant; its
+    dimension is `disturbance_dim`.
+    """
+
+    state_dim: ClassVar[int]
+    input_dim: ClassVar[int]
+    disturbance_dim: ClassVar[int]
+
+    @abc.abstractmethod
+    def vector_field(
+        self,
+        t: Float[Array, ""],
+        x: Float[Array, " n"],
+        u: Float[Array, " m"],
+        d: Float[Array, " d"],
+    ) -> Float[Array, " n"]:
+        """Time derivative of the state."""
+
+
+class AbstractSecondOrderPlant(AbstractPlant):
+    r"""SISO plants of the thesis's class (2.5): $\dot x_1 = x_2$, $\dot x_2 = f(x) + b u + d$.
+
+    With a known basis $\Phi(x)$ the drift is linearly parametrised, $f(x) = \theta^{*T}\Phi(x)$ (2.7).
+    """
+
+    state_dim: ClassVar[int] = 2
+    input_dim: ClassVar[int] = 1
+    disturbance_dim: ClassVar[int] = 1
+
+    @abc.abstractmethod
+    def drift(self, x: Float[Array, " 2"]) -> Float[Array, ""]:
+        """The drift $f(x)$ of (2.5)."""
+
+    @abc.abstractmethod
+    def input_gain(self, x: Float[Array, " 2"]) -> Float[Array, ""]:
+        """The control coefficient $b$ of (2.5)."""
+
+    @abc.abstractmethod
+    def regressor(self, x: Float[Array, " 2"]) -> Float[Array, " r"]:
+        r"""The known basis $\Phi(x)$ of (2.7)."""
+
+    def vector_field(self, t, x, u, d):
+        """(2.5) with the disturbance in the input channel."""
+        del t
+        accel = self.drift(x) + self.input_gain(x) * u[0] + d[0]
+        return x.at[0].set(x[1]).at[1].set(accel)

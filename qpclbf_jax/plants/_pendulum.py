@@ -1,0 +1,53 @@
+"""The inverted pendulum (2.86) of the thesis's Chapter 2 experiments."""
+
+import equinox as eqx
+import jax.numpy as jnp
+from jaxtyping import Array, ArrayLike, Float
+
+from .._misc import as_float
+from ._base import AbstractSecondOrderPlant
+
+NOMINAL_THETA = (1.0, -1.0)
+NOMINAL_B = 1.0
+
+
+class InvertedPendulum(AbstractSecondOrderPlant):
+    r"""Inverted pendulum (2.86): $\dot x_1 = x_2$, $\dot x_2 = \theta_1\sin x_1 + \theta_2 x_2|x_2| + b u + d$.
+
+    $x_1$ is the angle (rad), $x_2$ the angular velocity (rad/s), $u$ the joint torque (N·m).
+    The nominal plant has $\theta^* = [1, -1]$ and $b = 1$; the basis is
+    $\Phi(x) = [\sin x_1,\ x_2|x_2|]$.
+
+    Attributes:
+        theta: Coefficients of $\Phi(x)$ in the drift, shape (2,).
+        b: Control coefficient.
+    """
+
+    theta: Float[Array, " 2"] = eqx.field(converter=as_float, default=NOMINAL_THETA)
+    b: Float[Array, ""] = eqx.field(converter=as_float, default=NOMINAL_B)
+
+    def __check_init__(self):
+        if jnp.shape(self.theta) != (2,):
+            raise ValueError(f"InvertedPendulum.theta must have shape (2,), got {jnp.shape(self.theta)}.")
+        if jnp.shape(self.b) != ():
+            raise ValueError(f"InvertedPendulum.b must be a scalar, got shape {jnp.shape(self.b)}.")
+
+    def regressor(self, x):
+        """$\\Phi(x) = [\\sin x_1, x_2|x_2|]$."""
+        return jnp.stack([jnp.sin(x[0]), x[1] * jnp.abs(x[1])])
+
+    def drift(self, x):
+        """$f(x) = \\theta^T\\Phi(x)$."""
+        return jnp.dot(self.theta, self.regressor(x))
+
+    def input_gain(self, x):
+        """The constant control coefficient $b$."""
+        del x
+        return self.b
+
+    def perturbed(self, delta_theta: ArrayLike, delta_b: ArrayLike) -> "InvertedPendulum":
+        r"""Multiplicative uncertainty of E2.2: $\theta \to (1+\Delta\theta)\theta$, $b \to (1+\Delta b)b$.
+
+        The same factor scales both components of $\theta$ (spec §8 #23: one scalar axis in Fig. 2.5).
+        """
+        return InvertedPendulum(theta=(1.0 + as_float(delta_theta)) * self.theta, b=(1.0 + as_float(delta_b)) * self.b)

@@ -1,0 +1,211 @@
+"""The closed loop: one `simulate` for every plant and controller of the library."""
+
+import math
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float, PyTree
+
+from ..controllers._base import AbstractController, Diagnostics
+from ..plants._base import AbstractPlant
+from ..qp import QPStatus
+from ._metrics import Metrics, MetricsAccumulator
+from ._signals import AbstractDisturbance, NoDisturbance
+
+
+class Trajectory(eqx.Module):
+    """Result of `simulate`.
+
+    Saved arrays have a leading time axis of length `num_steps // save_every` (sample instants
+    $t_0, t_{s}, t_{2s}, \\ldots$, states *before* the control of that sample is applied).
+
+    Attributes:
+        ts: Saved sample times.
+        xs: Plant states at the saved samples.
+        us: Controls applied from the saved samples on.
+        diagnostics: `Diagnostics` stacked over the saved samples.
+        controller_states: The continuous controller states (e.g. adaptive weights) at the saved samples.
+        discrete_states: The discrete controller states after each saved sample (history stacks, ...).
+        final_x: Plant state at `t_final`.
+        final_controller_state: `(continuous, discrete)` at `t_final`.
+        metrics: `Metrics` accumulated at every control sample (not only the saved ones).
+        diverged: True when the run was frozen because the state left the divergence bound.
+    """
+
+    ts: Float[Array, " s"]
+    xs: Float[Array, "s n"]
+    us: Float[Array, "s m"]
+    diagnostics: Diagnostics
+    controller_states: PyTree
+    discrete_states: PyTree
+    final_x: Float[Array, " n"]
+    final_controller_state: tuple[PyTree, PyTree]
+    metrics: Metrics
+    diverged: Bool[Array, ""]
+
+
+class _ClosedLoopField(eqx.Module):
+    """Vector field of (plant state, continuous controller state) with the control held."""
+
+    plant: AbstractPlant
+    controller: AbstractController
+    disturbance: AbstractDisturbance
+
+    def __call__(self, t, y, args):
+        x, continuous = y
+        u, discrete = args
+        dx = self.plant.vector_field(t, x, u, self.disturbance(t))
+        dcont = self.controller.rate(t, x, u, continuous, discrete)
+        return dx, dcont
+
+
+def _is_concrete(value) -> bool:
+    return not isinstance(value, jax.core.Tracer)
+
+
+def _validate(plant, controller, x0, t_final, dt, substeps, save_every, divergence_bound):
+    if not isinstance(plant, AbstractPlant):
+        raise ValueError(f"simulate: `plant` must be an AbstractPlant, got {type(plant).__name__}.")
+    if not isinstance(controller, AbstractController):
+        raise ValueError(f"simulate: `controller` must be an AbstractController, got {type(controller).__name__}.")
+    if jnp.shape(x0) != (plant.state_dim,):
+        raise ValueError(f"simulate: `x0` must have shape ({plant.state_dim},) for {type(plant).__name__}, got {jnp.shape(x0)}.")
+    for name, value in (("t_final", t_final), ("dt", dt)):
+        if not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
+            raise ValueError(f"simulate: `{name}` must be a positive Python float (it fixes the number of steps), got {value!r}.")
+    steps = t_final / dt
+    if abs(steps - round(steps)) > 1e-6 * max(1.0, steps):
+        raise ValueError(f"simulate: `t_final`/`dt` must be an integer number of control periods, got {steps}.")
+    num_steps = int(round(steps))
+    if not isinstance(substeps, int) or substeps < 1:
+        raise ValueError(f"simulate: `substeps` must be an int >= 1, got {substeps!r}.")
+    if not isinstance(save_every, int) or save_every < 1 or num_steps % save_every != 0:
+        raise ValueError(f"simulate: `save_every` must be a positive int dividing the {num_steps} control steps, got {save_every!r}.")
+    if not divergence_bound > 0:
+        raise ValueError(f"simulate: `divergence_bound` must be > 0, got {divergence_bound!r}.")
+    return num_steps
+
+
+def simulate(
+    plant: AbstractPlant,
+    controller: AbstractController,
+    x0: Float[Array, " n"],
+    *,
+    t_final: float,
+    dt: float,
+    disturbance: AbstractDisturbance | None = None,
+    measurement_noise: AbstractDisturbance | None = None,
+    solver: diffrax.AbstractSolver | None = None,
+    substeps: int = 1,
+    save_every: int = 1,
+    metrics_window: tuple[float, float] = (0.0, math.inf),
+    divergence_bound: float = 1e6,
+    t0: float = 0.0,
+    checkpoint: bool = False,
+) -> Trajectory:
+    r"""Simulate a sampled-data closed loop.
+
+    At each sample $t_k = t_0 + k\,\Delta t$ the controller reads the (possibly noisy) state,
+    updates its discrete states and returns $u_k$, held on $[t_k, t_{k+1})$ (zero-order hold).
+    The plant and the controller's continuous states are then integrated jointly over the
+    interval by `substeps` fixed steps of the diffrax `solver` (default `diffrax.RK4()`), with
+    the disturbance $d(t)$ evaluated inside the solver's stages.
+
+    The loop is a `jax.lax.scan` (no Python loop over time, static shapes), so `simulate` is
+    safe under `jax.jit`, `jax.vmap` and `jax.grad`. Metrics are accumulated at every sample.
+
+    Args:
+        plant: The true plant.
+        controller: Any `AbstractController`.
+        x0: Initial plant state.
+        t_final: Horizon in s (a Python float; the number of steps is static).
+        dt: Control period in s.
+        disturbance: $d(t)$ entering the plant; none by default.
+        measurement_noise: Added to the state the controller reads; none by default.
+        solver: A diffrax solver with a fixed-step `step` (RK4, Heun, Euler, Tsit5, ...).
+        substeps: Solver steps per control period.
+        save_every: Save one sample in this many (metrics still use every sample).
+        metrics_window: `(t_start, t_end)`: only samples with $t_{start} \le t_k \le t_{end}$ enter the metrics.
+        divergence_bound: If $\|x\|_\infty$ exceeds it (or $x$ is not finite) the run is frozen and flagged.
+        t0: Initial time.
+        checkpoint: If True, `jax.checkpoint` each saved block, so reverse mode stores one carry per
+            block instead of every step (memory for long horizons; recomputes the forward pass once).
+
+    Returns:
+        A `Trajectory`.
+
+    Raises:
+        ValueError: For a wrong `x0` shape, non-positive `t_final`/`dt`, a horizon that is not a
+            whole number of periods, or a `save_every` that does not divide the number of steps.
+    """
+    num_steps = _validate(plant, controller, x0, t_final, dt, substeps, save_every, divergence_bound)
+    solver = diffrax.RK4() if solver is None else solver
+    disturbance = NoDisturbance(plant.disturbance_dim) if disturbance is None else disturbance
+    return _simulate(
+        plant, controller, jnp.asarray(x0), disturbance, measurement_noise, solver,
+        num_steps, float(dt), substeps, save_every, tuple(float(w) for w in metrics_window),
+        float(divergence_bound), float(t0), bool(checkpoint),
+    )
+
+
+@eqx.filter_jit
+def _simulate(plant, controller, x0, disturbance, measurement_noise, solver, num_steps, dt, substeps,
+              save_every, metrics_window, divergence_bound, t0, checkpoint):
+    dtype = jnp.result_type(x0, float)
+    x0 = x0.astype(dtype)
+    term = diffrax.ODETerm(_ClosedLoopField(plant, controller, disturbance))
+    t_start, t_end = metrics_window
+    h = dt / substeps
+    continuous0, discrete0 = controller.init(jnp.asarray(t0, dtype), x0)
+
+    # One dry call fixes the shapes of the per-sample record (computes nothing).
+    u_shape, _, diag_shape = eqx.filter_eval_shape(controller.sample, jnp.asarray(t0, dtype), x0, continuous0, discrete0)
+    num_outputs = diag_shape.tracking_error.shape[0]
+    acc0 = MetricsAccumulator.zeros(num_outputs, u_shape.shape[0], dtype)
+
+    def step(carry, k):
+        x, continuous, discrete, acc, diverged = carry
+        t = t0 + k * dt
+        x_meas = x if measurement_noise is None else x + measurement_noise(t)
+        u, discrete, diag = controller.sample(t, x_meas, continuous, discrete)
+        in_window = (t >= t_start - 1e-12) & (t <= t_end + 1e-12) & ~diverged
+        relaxed = diag.qp_status == QPStatus.relaxed._value
+        acc = acc.update(diag, u, in_window, relaxed)
+        y = (x, continuous)
+        for j in range(substeps):  # static, small: unrolled
+            ta, tb = t + j * h, t + (j + 1) * h
+            state = solver.init(term, ta, tb, y, (u, discrete))
+            y, _, _, _, _ = solver.step(term, ta, tb, y, (u, discrete), state, made_jump=True)
+        x_new, continuous_new = y
+        leaves = jax.tree_util.tree_leaves(y)
+        bad = jnp.logical_not(jnp.all(jnp.stack([jnp.all(jnp.isfinite(leaf)) for leaf in leaves])))
+        bad = bad | (jnp.max(jnp.abs(x_new)) > divergence_bound)
+        diverged_new = diverged | bad
+        # Freeze a diverged member so that a vmapped sweep never propagates inf/NaN.
+        keep = lambda new, old: jnp.where(diverged_new, old, new)
+        x_new = keep(x_new, x)
+        continuous_new = jax.tree_util.tree_map(keep, continuous_new, continuous)
+        record = (t, x, u, diag, continuous, discrete)
+        return (x_new, continuous_new, discrete, acc, diverged_new), record
+
+    def block(carry, block_index):
+        first = block_index * save_every
+        carry, record = step(carry, first)
+        if save_every > 1:
+            carry, _ = jax.lax.scan(lambda c, k: (step(c, k)[0], None), carry, first + 1 + jnp.arange(save_every - 1))
+        return carry, record
+
+    if checkpoint:
+        block = jax.checkpoint(block)
+    carry0 = (x0, continuous0, discrete0, acc0, jnp.asarray(False))
+    num_blocks = num_steps // save_every
+    (x_final, cont_final, disc_final, acc, diverged), records = jax.lax.scan(block, carry0, jnp.arange(num_blocks))
+    ts, xs, us, diags, conts, discs = records
+    return Trajectory(
+        ts=ts, xs=xs, us=us, diagnostics=diags, controller_states=conts, discrete_states=discs,
+        final_x=x_final, final_controller_state=(cont_final, disc_final),
+        metrics=acc.finalise(dt, diverged), diverged=diverged,
+    )

@@ -1,0 +1,3 @@
+"""Independent references used by the tests and benchmarks (NumPy, no JAX)."""
+
+from ._numpy_ch2 import care_double_integrator as care_double_integrator, numpy_baseline_loop as numpy_baseline_loop

@@ -1,0 +1,96 @@
+"""An independent NumPy implementation of the Chapter 2 baselines, one time step at a time.
+
+It shares no code with the JAX library: it is the reference that tests compare `simulate`
+against and the per-step loop that the sweep benchmark times. It follows spec Ch.2 §3, §4.1,
+§5.6 and §6 literally, with Python control flow.
+"""
+
+import math
+
+import numpy as np
+
+
+def care_double_integrator(q1: float, q2: float) -> np.ndarray:
+    """Closed-form CARE solution for F = [[0,1],[0,0]], G = [0,1]ᵀ, Q = diag(q1, q2) (spec §3)."""
+    p12 = math.sqrt(q1)
+    p22 = math.sqrt(q2 + 2.0 * p12)
+    return np.array([[p12 * p22, p12], [p12, p22]])
+
+
+def pendulum_rhs(x, u, d, theta, b):
+    """(2.86)."""
+    return np.array([x[1], theta[0] * math.sin(x[0]) + theta[1] * x[1] * abs(x[1]) + b * u + d])
+
+
+def numpy_baseline_loop(
+    theta_true, b_true, *, theta_nom=(1.0, -1.0), b0=1.0, gamma=2.0, q=(1.0, 1.0), robust_gain=0.0,
+    slack_weight=100.0, u_max=3.0, amplitude=0.5, omega=1.0, x0=(0.0, 0.0), t_final=1.0, dt=1e-3,
+    barrier_gain=None, v_min=-1.0, v_max=1.0, push=None,
+):
+    """Simulate QP-CLF (or QP-CLBF when `barrier_gain` is given) with RK4 and zero-order hold.
+
+    Args:
+        push: Optional `(magnitude, start, duration)` rectangular disturbance.
+
+    Returns:
+        dict with `xs` (N+1, 2), `us` (N,), `v_opt` (N,), `rmse`, `rms_u`, `peak_u`, `barrier_violation`.
+    """
+    P = care_double_integrator(*q)
+    D = np.diag([1.0 / gamma, 1.0])
+    P_gamma = D @ P @ D
+    alpha3 = min(q) / np.linalg.eigvalsh(P).max()
+    F = np.array([[0.0, 1.0], [0.0, 0.0]])
+    G = np.array([0.0, 1.0])
+    theta_true, theta_nom = np.asarray(theta_true, float), np.asarray(theta_nom, float)
+    n = int(round(t_final / dt))
+    x = np.array(x0, float)
+    xs, us, vs = [x.copy()], [], []
+    sum_e2 = sum_u2 = peak = violation = 0.0
+
+    def disturbance(t):
+        if push is None:
+            return 0.0
+        magnitude, start, duration = push
+        return magnitude if start <= t < start + duration else 0.0
+
+    for k in range(n):
+        t = k * dt
+        yd, yd1, yd2 = amplitude * math.sin(omega * t), amplitude * omega * math.cos(omega * t), -amplitude * omega**2 * math.sin(omega * t)
+        xi = np.array([yd - x[0], yd1 - x[1]])
+        V = xi @ P_gamma @ xi
+        LFV = xi @ (P_gamma @ F + F.T @ P_gamma) @ xi
+        LGV = 2.0 * xi @ P_gamma @ G
+        psi0 = LFV + alpha3 / gamma * V + robust_gain * abs(LGV)
+        psi1 = LGV
+        v_ad = theta_nom[0] * math.sin(x[0]) + theta_nom[1] * x[1] * abs(x[1])
+        u_s = yd2 - v_ad
+        lo, hi = u_s - abs(b0) * u_max, u_s + abs(b0) * u_max
+        if barrier_gain is not None:
+            h1, h2 = x[1] - v_min, v_max - x[1]
+            zlo, zhi = yd2 - barrier_gain * h2, yd2 + barrier_gain * h1
+            ilo, ihi = max(lo, zlo), min(hi, zhi)
+            if ilo <= ihi:
+                lo, hi = ilo, ihi
+            else:  # control bounds win: the CB end nearest the ZCBF interval (spec §5.6)
+                lo = hi = hi if zlo > hi else lo
+            violation = max(violation, -h1, -h2, 0.0)
+        if psi0 > 0 and abs(psi1) >= 1e-12:
+            v_unc = -slack_weight * psi1 * psi0 / (1.0 + slack_weight * psi1**2)
+        else:
+            v_unc = 0.0
+        v = min(max(v_unc, lo), hi)
+        u = (u_s - v) / b0
+        sum_e2 += xi[0] ** 2
+        sum_u2 += u**2
+        peak = max(peak, abs(u))
+        # RK4 with u held, d evaluated at the stage times.
+        k1 = pendulum_rhs(x, u, disturbance(t), theta_true, b_true)
+        k2 = pendulum_rhs(x + 0.5 * dt * k1, u, disturbance(t + 0.5 * dt), theta_true, b_true)
+        k3 = pendulum_rhs(x + 0.5 * dt * k2, u, disturbance(t + 0.5 * dt), theta_true, b_true)
+        k4 = pendulum_rhs(x + dt * k3, u, disturbance(t + dt), theta_true, b_true)
+        x = x + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+        xs.append(x.copy())
+        us.append(u)
+        vs.append(v)
+    return {"xs": np.asarray(xs), "us": np.asarray(us), "v_opt": np.asarray(vs), "rmse": math.sqrt(sum_e2 / n),
+            "rms_u": math.sqrt(sum_u2 / n), "peak_u": peak, "barrier_violation": violation}
