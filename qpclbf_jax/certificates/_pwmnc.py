@@ -3,7 +3,7 @@
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
-from .._misc import as_float
+from .._misc import as_inexact
 
 # |psi1|^2 below this counts as psi1 = 0: spec §3 treats |Psi1| < 1e-12 as v_opt = 0 (§8 #30).
 _PSI1_SQ_TOL = 1e-24
@@ -39,8 +39,8 @@ def pwmnc(
         Freeman and Kokotović, "Inverse optimality in robust stabilization", SIAM J. Control
         Optim., 1996 (the PWMNC formula; Remark 1 of the thesis relates it to the QP (2.23)).
     """
-    psi0 = as_float(psi0)
-    psi1 = as_float(psi1)
+    psi0 = as_inexact(psi0)
+    psi1 = as_inexact(psi1)
     if psi0.ndim != 0:
         raise ValueError(f"`psi0` must be a scalar, got shape {psi0.shape}.")
     sq = jnp.sum(psi1 * psi1)

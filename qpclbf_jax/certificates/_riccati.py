@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
-from .._misc import as_float
+from .._misc import as_inexact
 from ._checks import check_positive, check_shape, check_square, check_symmetric
 
 
@@ -38,7 +38,7 @@ def care_residual(
     Returns:
         The residual matrix; it is zero at a solution.
     """
-    A, B, Q, R, P = (as_float(a) for a in (A, B, Q, R, P))
+    A, B, Q, R, P = (as_inexact(a) for a in (A, B, Q, R, P))
     K = jnp.linalg.solve(R, B.T @ P)
     return A.T @ P + P @ A - P @ B @ K + Q
 
@@ -55,6 +55,8 @@ def _solve_lyapunov(Ac: Float[Array, "n n"], C: Float[Array, "n n"]) -> Float[Ar
     return jnp.linalg.solve(L, -C.reshape(n * n)).reshape(n, n)
 
 
+# Jitted so that eager calls (and finite-difference checks) reuse one compiled kernel per shape.
+@functools.partial(jax.jit, static_argnums=(4, 5))
 def _care_sign(A, B, Q, R, num_sign_iterations: int, num_newton_steps: int):
     """Primal CARE solve: matrix-sign Newton iteration, then Newton-Kleinman refinement."""
     n = A.shape[0]
@@ -92,6 +94,7 @@ def _care(A, B, Q, R, num_sign_iterations, num_newton_steps):
 
 
 @_care.defjvp
+@functools.partial(jax.jit, static_argnums=(0, 1))
 def _care_jvp(num_sign_iterations, num_newton_steps, primals, tangents):
     # Implicit differentiation of the CARE. With K = R^{-1} B^T P and A_c = A - BK, differentiating
     # A^T P + P A - P B R^{-1} B^T P + Q = 0 (d(R^{-1}) = -R^{-1} dR R^{-1}, R = R^T) gives
@@ -167,7 +170,7 @@ def solve_care(
     check_shape(R, (m, m), "R")
     check_symmetric(Q, "Q", definite=False)
     check_symmetric(R, "R", definite=True)
-    A, B, Q, R = (as_float(a) for a in (A, B, Q, R))
+    A, B, Q, R = (as_inexact(a) for a in (A, B, Q, R))
     return _care(A, B, Q, R, int(num_sign_iterations), int(num_newton_steps))
 
 
@@ -195,7 +198,7 @@ def care_integrator_chain(q_diag: Float[ArrayLike, " r"]) -> Float[Array, "r r"]
     if np.ndim(q_diag) != 1 or np.shape(q_diag)[0] not in (1, 2):
         raise ValueError(f"`q_diag` must have shape (1,) or (2,), got {tuple(np.shape(q_diag))}.")
     check_positive(q_diag, "q_diag")
-    q = as_float(q_diag)
+    q = as_inexact(q_diag)
     if q.shape[0] == 1:
         return jnp.sqrt(q).reshape(1, 1)
     p12 = jnp.sqrt(q[0])
@@ -224,7 +227,7 @@ def integrator_chain(
         raise ValueError(f"`relative_degree` and `block_size` must be >= 1, got {r} and {m}.")
     F = np.kron(np.eye(r, k=1), np.eye(m))
     G = np.kron(np.eye(r)[:, -1:], np.eye(m))
-    return as_float(F), as_float(G)
+    return as_inexact(F), as_inexact(G)
 
 
 def rapid_exponential_scaling(
@@ -245,6 +248,6 @@ def rapid_exponential_scaling(
     Returns:
         The diagonal of $D_\gamma$, shape `(r m,)`.
     """
-    gamma = as_float(gamma)
+    gamma = as_inexact(gamma)
     powers = np.repeat(np.arange(relative_degree - 1, -1, -1, dtype=float), block_size)
     return gamma ** (-jnp.asarray(powers, dtype=gamma.dtype))

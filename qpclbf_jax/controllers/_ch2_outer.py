@@ -2,8 +2,8 @@
 
 import jax.numpy as jnp
 
-from ..certificates import rclf_row, virtual_input_bounds
-from ..qp import QPStatus, intersect_intervals, solve_scalar_slack_qp
+from ..certificates import virtual_input_bounds
+from ..qp import solve_scalar_slack_qp
 from ._base import Diagnostics
 
 
@@ -48,12 +48,13 @@ def outer_layer(clf, robust_gain, slack_weight, u_max, b0, xi, y_d_ddot, v_ad, z
     u_s = y_d_ddot - v_ad
     cb_lower, cb_upper = virtual_input_bounds(u_s, b0, u_max)
     if zcbf_interval is None:
-        lower, upper, interval_status = cb_lower, cb_upper, None
+        solution = solve_scalar_slack_qp(psi0, psi1, slack_weight, cb_lower, cb_upper)
     else:
-        lower, upper, interval_status = intersect_intervals(cb_lower, cb_upper, zcbf_interval[0], zcbf_interval[1])
-    solution = solve_scalar_slack_qp(psi0, psi1, slack_weight, lower, upper)
+        # Control bounds are the hard interval, the ZCBF rows the soft one (spec §8 #11).
+        solution = solve_scalar_slack_qp(psi0, psi1, slack_weight, zcbf_interval[0], zcbf_interval[1],
+                                         hard_lower=cb_lower, hard_upper=cb_upper)
     v_opt, rho = solution.z[0], solution.z[1]
-    status = solution.status if interval_status is None else interval_status
+    status = solution.status
     u_star = (u_s - v_opt) / b0
     return u_star, v_opt, rho, status, V
 
@@ -77,4 +78,3 @@ def _status_int(status):
     return getattr(status, "_value", status)
 
 
-__all__ = ["outer_layer", "tracking_error_state", "velocity_zcbf_interval", "make_diagnostics", "QPStatus", "rclf_row"]

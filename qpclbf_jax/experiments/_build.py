@@ -7,10 +7,10 @@ import jax.numpy as jnp
 from ..certificates import rapid_exponential_clf
 from ..controllers import QPCLBF, QPCLF
 from ..plants import InvertedPendulum
-from ..sim import GaussianNoise, RectangularPush, SinusoidDisturbance, SinusoidReference, SumDisturbance
+from ..sim import RK4, GaussianNoise, RectangularPush, SinusoidDisturbance, SinusoidReference, SumDisturbance
 
 SOLVER_CLASSES = {
-    "rk4": diffrax.RK4,
+    "rk4": RK4,
     "euler": diffrax.Euler,
     "heun": diffrax.Heun,
     "midpoint": diffrax.Midpoint,

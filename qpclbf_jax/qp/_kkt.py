@@ -63,6 +63,40 @@ def backward_sub_t(L: list[list[Array]], B: Float[Array, "*batch n"]) -> Float[A
     return jnp.stack(x, axis=-1)
 
 
+def _ldl_core(get_M, get_r, m: int, rtol: float):
+    """Unrolled $LDL^\top$ solve on entry getters; shared by both memory layouts below."""
+    one = jnp.ones_like(get_M(0, 0))
+    ok = jnp.ones(one.shape, dtype=bool)
+    Lf: list[list[Array]] = [[None] * m for _ in range(m)]  # type: ignore[list-item]
+    d: list[Array] = [None] * m  # type: ignore[list-item]
+    for j in range(m):
+        Mjj = get_M(j, j)
+        dj = Mjj
+        for p in range(j):
+            dj = dj - Lf[j][p] * Lf[j][p] * d[p]
+        okj = dj > rtol * Mjj
+        ok = ok & okj
+        d[j] = jnp.where(okj, dj, one)
+        for i in range(j + 1, m):
+            s = get_M(i, j)
+            for p in range(j):
+                s = s - Lf[i][p] * Lf[j][p] * d[p]
+            Lf[i][j] = s / d[j]
+    yv: list[Array] = [None] * m  # type: ignore[list-item]
+    for i in range(m):
+        s = get_r(i)
+        for p in range(i):
+            s = s - Lf[i][p] * yv[p]
+        yv[i] = s
+    x: list[Array] = [None] * m  # type: ignore[list-item]
+    for i in reversed(range(m)):
+        s = yv[i] / d[i]
+        for p in range(i + 1, m):
+            s = s - Lf[p][i] * x[p]
+        x[i] = s
+    return x, ok
+
+
 def ldl_solve(
     M: Float[Array, "*batch m m"], r: Float[Array, "*batch m"], rtol: float
 ) -> tuple[Float[Array, "*batch m"], Bool[Array, "*batch"]]:
@@ -78,35 +112,17 @@ def ldl_solve(
         `(x, ok)`: the solution and whether every pivot passed the test.
     """
     m = M.shape[-1]
-    one = jnp.ones_like(M[..., 0, 0])
-    ok = jnp.ones(M.shape[:-2], dtype=bool)
-    Lf: list[list[Array]] = [[None] * m for _ in range(m)]  # type: ignore[list-item]
-    d: list[Array] = [None] * m  # type: ignore[list-item]
-    for j in range(m):
-        dj = M[..., j, j]
-        for p in range(j):
-            dj = dj - Lf[j][p] * Lf[j][p] * d[p]
-        okj = dj > rtol * M[..., j, j]
-        ok = ok & okj
-        d[j] = jnp.where(okj, dj, one)
-        for i in range(j + 1, m):
-            s = M[..., i, j]
-            for p in range(j):
-                s = s - Lf[i][p] * Lf[j][p] * d[p]
-            Lf[i][j] = s / d[j]
-    yv: list[Array] = [None] * m  # type: ignore[list-item]
-    for i in range(m):
-        s = r[..., i]
-        for p in range(i):
-            s = s - Lf[i][p] * yv[p]
-        yv[i] = s
-    x: list[Array] = [None] * m  # type: ignore[list-item]
-    for i in reversed(range(m)):
-        s = yv[i] / d[i]
-        for p in range(i + 1, m):
-            s = s - Lf[p][i] * x[p]
-        x[i] = s
+    x, ok = _ldl_core(lambda i, j: M[..., i, j], lambda i: r[..., i], m, rtol)
     return jnp.stack(x, axis=-1), ok
+
+
+def ldl_solve_lead(
+    M: Float[Array, "m m *batch"], r: Float[Array, "m *batch"], rtol: float
+) -> tuple[Float[Array, "m *batch"], Bool[Array, "*batch"]]:
+    """`ldl_solve` with the matrix axes *leading* (batch axes last, contiguous: see `_select.py`)."""
+    m = M.shape[0]
+    x, ok = _ldl_core(lambda i, j: M[i, j], lambda i: r[i], m, rtol)
+    return jnp.stack(x, axis=0), ok
 
 
 def pivot_rtol(dtype) -> float:

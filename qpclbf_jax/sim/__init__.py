@@ -13,3 +13,4 @@ from ._signals import (
     SumDisturbance as SumDisturbance,
 )
 from ._simulate import Trajectory as Trajectory, simulate as simulate
+from ._solvers import RK4 as RK4

@@ -14,6 +14,7 @@ from ..plants._base import AbstractPlant
 from ..qp import QPStatus
 from ._metrics import Metrics, MetricsAccumulator
 from ._signals import AbstractDisturbance, NoDisturbance
+from ._solvers import RK4
 
 
 class Trajectory(eqx.Module):
@@ -53,10 +54,14 @@ class _ClosedLoopField(eqx.Module):
     plant: AbstractPlant
     controller: AbstractController
     disturbance: AbstractDisturbance
+    continuous_control: bool = eqx.field(static=True, default=False)
 
     def __call__(self, t, y, args):
         x, continuous = y
         u, discrete = args
+        if self.continuous_control:
+            # Continuous-time feedback: the control law is re-evaluated at every solver stage.
+            u = self.controller.sample(t, x, continuous, discrete)[0]
         dx = self.plant.vector_field(t, x, u, self.disturbance(t))
         dcont = self.controller.rate(t, x, u, continuous, discrete)
         return dx, dcont
@@ -105,6 +110,7 @@ def simulate(
     divergence_bound: float = 1e6,
     t0: float = 0.0,
     checkpoint: bool = False,
+    control: str = "zoh",
 ) -> Trajectory:
     r"""Simulate a sampled-data closed loop.
 
@@ -125,7 +131,7 @@ def simulate(
         dt: Control period in s.
         disturbance: $d(t)$ entering the plant; none by default.
         measurement_noise: Added to the state the controller reads; none by default.
-        solver: A diffrax solver with a fixed-step `step` (RK4, Heun, Euler, Tsit5, ...).
+        solver: A diffrax solver, used through its `init`/`step` with a fixed step (default `qpclbf_jax.sim.RK4()`; `diffrax.Heun()`, `diffrax.Euler()`, `diffrax.Tsit5()`, ... work too).
         substeps: Solver steps per control period.
         save_every: Save one sample in this many (metrics still use every sample).
         metrics_window: `(t_start, t_end)`: only samples with $t_{start} \le t_k \le t_{end}$ enter the metrics.
@@ -133,6 +139,12 @@ def simulate(
         t0: Initial time.
         checkpoint: If True, `jax.checkpoint` each saved block, so reverse mode stores one carry per
             block instead of every step (memory for long horizons; recomputes the forward pass once).
+
+        control: `"zoh"` (default): sampled-data control, held between samples, as the thesis's
+            experiments run. `"continuous"`: the control law is re-evaluated at every solver
+            stage (the continuous-time feedback the thesis's proofs assume); discrete controller
+            states still change only at the samples. The difference between the two is the
+            sampling effect, e.g. the $O(\Delta t)$ barrier excursion of a ZCBF under a hold.
 
     Returns:
         A `Trajectory`.
@@ -142,21 +154,23 @@ def simulate(
             whole number of periods, or a `save_every` that does not divide the number of steps.
     """
     num_steps = _validate(plant, controller, x0, t_final, dt, substeps, save_every, divergence_bound)
-    solver = diffrax.RK4() if solver is None else solver
+    if control not in ("zoh", "continuous"):
+        raise ValueError(f"simulate: `control` must be 'zoh' or 'continuous', got {control!r}.")
+    solver = RK4() if solver is None else solver
     disturbance = NoDisturbance(plant.disturbance_dim) if disturbance is None else disturbance
     return _simulate(
         plant, controller, jnp.asarray(x0), disturbance, measurement_noise, solver,
         num_steps, float(dt), substeps, save_every, tuple(float(w) for w in metrics_window),
-        float(divergence_bound), float(t0), bool(checkpoint),
+        float(divergence_bound), float(t0), bool(checkpoint), control == "continuous",
     )
 
 
 @eqx.filter_jit
 def _simulate(plant, controller, x0, disturbance, measurement_noise, solver, num_steps, dt, substeps,
-              save_every, metrics_window, divergence_bound, t0, checkpoint):
+              save_every, metrics_window, divergence_bound, t0, checkpoint, continuous_control):
     dtype = jnp.result_type(x0, float)
     x0 = x0.astype(dtype)
-    term = diffrax.ODETerm(_ClosedLoopField(plant, controller, disturbance))
+    term = diffrax.ODETerm(_ClosedLoopField(plant, controller, disturbance, continuous_control))
     t_start, t_end = metrics_window
     h = dt / substeps
     continuous0, discrete0 = controller.init(jnp.asarray(t0, dtype), x0)
@@ -168,7 +182,7 @@ def _simulate(plant, controller, x0, disturbance, measurement_noise, solver, num
 
     def step(carry, k):
         x, continuous, discrete, acc, diverged = carry
-        t = t0 + k * dt
+        t = jnp.asarray(t0 + k * dt, dtype)  # a float32 run stays float32
         x_meas = x if measurement_noise is None else x + measurement_noise(t)
         u, discrete, diag = controller.sample(t, x_meas, continuous, discrete)
         in_window = (t >= t_start - 1e-12) & (t <= t_end + 1e-12) & ~diverged

@@ -1,0 +1,271 @@
+r"""Exact solver for small dense QPs: enumerate the active sets, then one differentiable KKT solve."""
+
+import itertools
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float
+
+from .._misc import as_float
+from ._base import AbstractQPSolver, QPSolution, QPStatus, prepare_problem, violation_of
+from ._select import dual_active_set
+from ._kkt import (
+    Whitened,
+    feas_rtol,
+    kkt_score,
+    kkt_solve,
+    ldl_solve,
+    masked_system,
+    pivot_rtol,
+    residual_scale,
+)
+
+
+def subset_table(k: int, max_size: int) -> list[np.ndarray]:
+    """Static index subsets of `range(k)` of each size `1..max_size` (built with itertools at trace time)."""
+    return [np.array(list(itertools.combinations(range(k), j)), dtype=np.int32) for j in range(1, max_size + 1)]
+
+
+def enumerate_active_sets(
+    M: Float[Array, "k k"], r: Float[Array, " k"], mask: Bool[Array, " k"], max_size: int, rtol: float
+) -> tuple[Bool[Array, " k"], Float[Array, ""]]:
+    r"""Best active set among all subsets of at most `max_size` rows, by KKT violation.
+
+    For each subset $S$ (rows linearly independent, all in `mask`) the dual solve
+    $M_{SS}\lambda_S = r_S$ gives the unique KKT candidate of that set; its score is the largest
+    violation of dual feasibility ($\lambda_S \ge 0$) and primal feasibility ($r - M\lambda \le 0$),
+    see `kkt_score`. The optimum of a feasible QP has a KKT multiplier supported on at most
+    $\min(n, k)$ linearly independent rows (Carathéodory), so the minimum score is ~0 exactly when
+    the QP is feasible, and then that subset's point is the unique minimiser. Subsets are
+    grouped by size so each group is one batched, unrolled $j \times j$ solve.
+
+    Returns:
+        `(active, score)`: the membership of the best subset and its score. Ties (degenerate
+        problems, where several sets give the same $z$) go to the smallest, first subset.
+    """
+    k = M.shape[-1]
+    diag = jnp.diagonal(M)
+    neg_inf = -jnp.inf
+    empty_primal = jnp.max(jnp.where(mask, r, neg_inf), initial=neg_inf)
+    scores = [jnp.maximum(empty_primal, jnp.zeros_like(r[0]))[None]]
+    members = [np.zeros((1, k), dtype=bool)]
+    for idx in subset_table(k, max_size):
+        j = idx.shape[1]
+        MSS = M[idx[:, :, None], idx[:, None, :]]  # (C, j, j)
+        lam, ok = ldl_solve(MSS, r[idx], rtol)  # (C, j), (C,)
+        res = r[None, :]
+        for p in range(j):
+            res = res - M[idx[:, p], :] * lam[:, p : p + 1]  # (C, k): r - M[:, S] lambda_S
+        dual = jnp.max(-lam * diag[idx], axis=1)
+        primal = jnp.max(jnp.where(mask[None, :], res, neg_inf), axis=1)
+        valid = ok & jnp.all(mask[idx], axis=1)
+        score = jnp.maximum(jnp.maximum(dual, primal), jnp.zeros_like(dual))
+        scores.append(jnp.where(valid, score, jnp.inf))
+        member = np.zeros((idx.shape[0], k), dtype=bool)
+        np.put_along_axis(member, idx, True, axis=1)
+        members.append(member)
+    scores_all = jnp.concatenate(scores)
+    best = jnp.argmin(scores_all)
+    return jnp.asarray(np.concatenate(members))[best], scores_all[best]
+
+
+def elastic_newton(
+    W: Whitened,
+    b: Float[Array, " k"],
+    mask: Bool[Array, " k"],
+    w: Float[Array, ""],
+    skip: Bool[Array, ""],
+    max_iter: int,
+    rtol: float,
+    tol: Float[Array, ""],
+) -> tuple[Bool[Array, " k"], Bool[Array, ""]]:
+    r"""Active set of the elastic relaxation, by a finite Newton method with exact line search.
+
+    The relaxation $\min \tfrac12 z^\top H z + c^\top z + \tfrac{w}{2}\lVert s\rVert^2$ s.t.
+    $Az - s \le b$ has optimal $s = (Az - b)_+$, i.e. it minimises the strongly convex piecewise
+    quadratic $f(z) = \tfrac12 z^\top H z + c^\top z + \tfrac w2 \lVert (Az-b)_+\rVert^2$. On the piece
+    $S = \{i : (Az - b)_i > 0\}$ the minimiser is the KKT point of $S$ with $D = I/w$ (the solve
+    is the well-conditioned dual $(M_{SS} + I/w)\lambda_S = r_S$, never $H + wA_S^\top A_S$); an
+    exact line search along the step to it gives strict descent, and a piece whose own minimiser
+    satisfies the KKT conditions ends the loop (Mangasarian's finite Newton method). The loop
+    works in $u = L^\top z$, where $Az = V^\top u$.
+
+    All inputs are constants of the differentiation: the caller re-solves the final set with
+    `kkt_solve`. Under `vmap` the loop runs until every batch element has converged; it does
+    not run at all when every element has `skip` (a feasible QP).
+
+    Returns:
+        `(active, converged)`.
+
+    References:
+        O. L. Mangasarian, "A finite Newton method for classification", Optimization Methods and
+        Software 17(5), 2002.
+    """
+    sg = jax.lax.stop_gradient
+    V, y, M, r = sg(W.V), sg(W.y), sg(W.M), sg(W.r)
+    b, w = sg(b), sg(w)
+    k = M.shape[-1]
+    D = jnp.full((k,), 1 / w)
+    zero = jnp.zeros_like(w)
+
+    def newton_point(S):
+        lam, _ = ldl_solve(masked_system(M, D, S), jnp.where(S, r, 0), rtol)
+        lam = jnp.where(S, lam, 0)
+        return -(y + V @ lam), kkt_score(M, D, r, mask, S, lam) <= tol
+
+    def body(carry):
+        u, S, _, it = carry
+        uS, conv = newton_point(S)
+        d = uS - u
+        az = V.T @ u - b
+        ad = V.T @ d
+        g0 = d @ (u + y)
+        hdd = d @ d
+
+        def dphi(t):  # derivative of f(u + t d); continuous, piecewise linear, non-decreasing
+            return g0 + t * hdd + w * jnp.sum(jnp.where(mask, ad * jnp.maximum(az + t * ad, 0), 0))
+
+        has_bp = mask & (ad != 0)
+        t_bp = -az / jnp.where(has_bp, ad, 1)
+        has_bp = has_bp & (t_bp > 0)
+        dphi_bp = jax.vmap(dphi)(t_bp)
+        t_lo = jnp.max(jnp.where(has_bp & (dphi_bp < 0), t_bp, zero), initial=zero)
+        # Rows active just to the right of t_lo, decided from the breakpoints (not from a
+        # rounded residual), so the row whose breakpoint *is* t_lo is classified exactly.
+        right = mask & jnp.where(ad > 0, t_lo >= t_bp, jnp.where(ad < 0, t_lo < t_bp, az > 0))
+        slope = hdd + w * jnp.sum(jnp.where(right, ad * ad, 0))
+        slope_safe = jnp.where(slope > 0, slope, 1)
+        t_star = jnp.where(slope > 0, t_lo - dphi(t_lo) / slope_safe, zero)
+        t_star = jnp.maximum(t_star, zero)
+        u_new = jnp.where(conv, uS, u + t_star * d)
+        S_new = jnp.where(conv, S, mask & (V.T @ u_new - b > 0))
+        return u_new, S_new, conv, it + 1
+
+    def cond(carry):
+        _, _, conv, it = carry
+        return (~conv) & (it < max_iter)
+
+    u0 = -y
+    S0 = mask & (r > 0)
+    _, S, conv, _ = jax.lax.while_loop(cond, body, (u0, S0, skip, jnp.array(0)))
+    return S, conv
+
+
+class ActiveSetQP(AbstractQPSolver):
+    r"""Exact solver for small dense QPs by active-set enumeration and one KKT solve.
+
+    Solves $\min_z \tfrac12 z^\top H z + c^\top z$ s.t. $A z \le b$ (rows in `row_mask`) with
+    $H \succ 0$, in three steps:
+
+    1. *Whitening.* $H = LL^\top$; $V = L^{-1}A^\top$, $M = V^\top V = AH^{-1}A^\top$ and
+       $r = A z_u - b$ with $z_u = -H^{-1}c$ (all unrolled, `_kkt.py`).
+    2. *Selection* (under `jax.lax.stop_gradient`). Every subset $S$ of at most $\min(n, k)$
+       rows is tried at once: $\lambda_S = M_{SS}^{-1} r_S$, and the subset with the smallest KKT
+       violation wins (`enumerate_active_sets`). That violation is ~0 iff the QP is feasible.
+    3. *One KKT solve* on the selected set, with a fixed-size masked $k\times k$ system
+       ($\lambda_i = 0$ rows for inactive $i$), differentiable in every input. `jax.grad` and
+       `jax.jvp` through `solve` therefore give the exact derivative of the solution map for the
+       optimal active set (implicit differentiation of the KKT system), and unselected singular
+       subsets cannot produce NaN gradients.
+
+    **Relaxation.** When no subset gives a KKT point (best violation above
+    $10\sqrt{\varepsilon}\,(1 + \max_i |r_i|)$) the QP has no feasible point, and the elastic
+    problem
+
+    $$\min_{z, s}\ \tfrac12 z^\top H z + c^\top z + \tfrac{w}{2}\lVert s \rVert^2
+    \quad\text{s.t.}\quad Az - s \le b \qquad (w = \texttt{relax\_weight})$$
+
+    is solved exactly instead (optimal $s = (Az - b)_+ \ge 0$; it is always feasible and strongly
+    convex). Its active set comes from a finite Newton method (`elastic_newton`) and its solution
+    from the same differentiable KKT solve with $M + I/w$; the status is `relaxed`,
+    `multipliers` are $\lambda = w s$ and `violation` is $\max_i s_i$. The relaxation is never
+    used on a feasible QP, so there the solution is exact whatever $w$. If the Newton loop does
+    not converge within `max_relax_iter` steps the status is `max_iter`.
+
+    Cost: $\sum_{j \le \min(n,k)} \binom{k}{j}$ small solves per QP (163 for $n = 4$, $k = 8$).
+    Every output is finite, also in float32; the dtype of the result is that of the inputs.
+
+    Attributes:
+        relax_weight: $w > 0$, the weight of the squared row violations in the relaxation
+            (traced: vmappable and differentiable).
+        max_relax_iter: Iteration budget of the finite Newton method of the relaxation.
+    """
+
+    relax_weight: Float[Array, ""] = eqx.field(converter=as_float, default=1e4)
+    method: str = eqx.field(static=True, default="dual")
+    max_iter: int | None = eqx.field(static=True, default=None)
+    max_relax_iter: int = eqx.field(static=True, default=50)
+
+    def __check_init__(self):
+        if self.method not in ("dual", "enumerate"):
+            raise ValueError(f"`method` must be 'dual' or 'enumerate', got {self.method!r}.")
+
+    def solve(
+        self,
+        H: Float[Array, "n n"],
+        c: Float[Array, " n"],
+        A: Float[Array, "k n"],
+        b: Float[Array, " k"],
+        row_mask: Bool[Array, " k"] | None = None,
+    ) -> QPSolution:
+        r"""Solve $\min \tfrac12 z^\top H z + c^\top z$ s.t. $A z \le b$ exactly.
+
+        Args:
+            H: Symmetric positive definite Hessian (only its symmetric part is used).
+            c: Linear cost.
+            A: Constraint matrix.
+            b: Right-hand side; rows with $b_i = +\infty$ are treated as absent.
+            row_mask: `False` where a row does not exist; `None` means every row exists.
+
+        Returns:
+            A `QPSolution`; `status` is `solved` or, for an infeasible QP, `relaxed`.
+
+        Raises:
+            ValueError: If a shape does not fit the problem form (checked before tracing).
+        """
+        H, c, A, b, mask = prepare_problem(H, c, A, b, row_mask)
+        max_iter = 4 * A.shape[0] + 10 if self.max_iter is None else self.max_iter
+        return _solve_exact(H, c, A, b, mask, self.relax_weight, self.method, max_iter, self.max_relax_iter)
+
+
+def _solve_exact(H, c, A, b, mask, relax_weight, method, max_iter, max_relax_iter) -> QPSolution:
+    n, k = H.shape[0], A.shape[0]
+    dtype = H.dtype
+    W = Whitened(H, c, A, b)
+    if k == 0:
+        z = W.z_of(jnp.zeros((0,), dtype))
+        return QPSolution(z, jnp.zeros((0,), dtype), QPStatus.solved, jnp.zeros((), dtype))
+    w = jnp.asarray(relax_weight, dtype=dtype)
+    rtol = pivot_rtol(dtype)
+    Ms, rs = jax.lax.stop_gradient(W.M), jax.lax.stop_gradient(W.r)
+    tol = feas_rtol(dtype) * residual_scale(rs, mask)
+    if method == "enumerate":
+        active_exact, best = enumerate_active_sets(Ms, rs, mask, min(n, k), rtol)
+        feasible = best <= tol
+        exact_converged = jnp.array(True)
+    else:
+        sg = jax.lax.stop_gradient
+        active_exact, feasible, exact_converged = dual_active_set(
+            sg(W.V), sg(W.y), Ms, sg(b), mask, tol, max_iter, rtol
+        )
+    active_relax, converged = elastic_newton(W, b, mask, w, feasible, max_relax_iter, rtol, tol)
+    sol = finish(W, A, b, mask, w, feasible, active_exact, active_relax, converged, rtol)
+    return eqx.tree_at(
+        lambda s: s.status, sol, QPStatus.where(exact_converged, sol.status, QPStatus.max_iter)
+    )
+
+
+def finish(W, A, b, mask, w, feasible, active_exact, active_relax, relax_converged, rtol) -> QPSolution:
+    """The one differentiable KKT solve on the selected set, and the `QPSolution` around it."""
+    k = A.shape[0]
+    active = jax.lax.stop_gradient(jnp.where(feasible, active_exact, active_relax))
+    # D = I/w only for the relaxation; `where` (not a product) keeps d/dw exactly 0 when feasible.
+    D = jnp.where(feasible, jnp.zeros((k,), w.dtype), jnp.broadcast_to(1 / w, (k,)))
+    z, lam, _ = kkt_solve(W, active, D, rtol)
+    status = QPStatus.where(
+        feasible, QPStatus.solved, QPStatus.where(relax_converged, QPStatus.relaxed, QPStatus.max_iter)
+    )
+    viol = jnp.where(feasible, jnp.zeros_like(w), violation_of(A, b, mask, z))
+    return QPSolution(z, lam, status, viol)

@@ -1,0 +1,145 @@
+r"""Iterative path: accelerated projected gradient on the dual, then an exact polish."""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float
+
+from .._misc import as_float
+from ._active_set import elastic_newton, finish
+from ._base import AbstractQPSolver, QPSolution, QPStatus, prepare_problem
+from ._kkt import Whitened, feas_rtol, kkt_score, kkt_solve, pivot_rtol, residual_scale
+
+
+class ProjectedGradientQP(AbstractQPSolver):
+    r"""Accelerated projected gradient on the dual with a fixed budget, then a KKT polish.
+
+    With the whitened quantities of `ActiveSetQP` ($M = AH^{-1}A^\top$, $r = Az_u - b$), the dual
+    of $\min \tfrac12 z^\top H z + c^\top z$ s.t. $Az \le b$ is the bound-constrained QP
+    $\min_{\lambda \ge 0} \tfrac12 \lambda^\top M \lambda - r^\top\lambda$. It is solved by FISTA
+    with gradient-based adaptive restart for a static `num_iters` steps (a `lax.fori_loop`; step
+    $1/\lVert M \rVert_\infty$, an upper bound of $\lambda_{\max}(M)$ by Gershgorin). The rows with
+    $\lambda_i > 0$ are the identified active set and the *polish* is the same differentiable
+    KKT solve as `ActiveSetQP`'s: once the active set is identified the solution is exact, and
+    gradients are the exact ones of the solution map. The cost per step is $O(k^2)$, independent
+    of the number of subsets, which is what makes it the path for larger problems.
+
+    **Status.** `solved` when the polished point satisfies the KKT conditions to the tolerance
+    of `ActiveSetQP`. Otherwise, if the last dual step is a Farkas certificate of infeasibility
+    ($\delta = \lambda_T - \lambda_{T-1}$ with $\lVert A^\top\delta\rVert$ small and
+    $b^\top\delta < 0$, the test of OSQP), the elastic relaxation of `ActiveSetQP`
+    ($\min \tfrac12 z^\top Hz + c^\top z + \tfrac w2\lVert s\rVert^2$ s.t. $Az - s \le b$) is solved
+    exactly and the status is `relaxed`; else the polished point (or the last iterate, when the
+    polished set is singular) is returned with status `max_iter`.
+
+    Attributes:
+        num_iters: Number of dual projected-gradient steps (static).
+        relax_weight: $w > 0$ of the relaxation (traced).
+        max_relax_iter: Iteration budget of the relaxation's finite Newton method.
+        infeas_tol: Relative tolerance of the infeasibility certificate.
+
+    References:
+        A. Beck, M. Teboulle, "A fast iterative shrinkage-thresholding algorithm", SIAM J. Imaging
+        Sciences 2(1), 2009. B. O'Donoghue, E. Candès, "Adaptive restart for accelerated gradient
+        schemes", Found. Comput. Math. 15, 2015. G. Banjac et al., "Infeasibility detection in
+        the alternating direction method of multipliers for convex optimization", JOTA 183, 2019.
+    """
+
+    num_iters: int = eqx.field(static=True, default=500)
+    relax_weight: Float[Array, ""] = eqx.field(converter=as_float, default=1e4)
+    max_relax_iter: int = eqx.field(static=True, default=50)
+    infeas_tol: float = eqx.field(static=True, default=1e-4)
+
+    def solve(
+        self,
+        H: Float[Array, "n n"],
+        c: Float[Array, " n"],
+        A: Float[Array, "k n"],
+        b: Float[Array, " k"],
+        row_mask: Bool[Array, " k"] | None = None,
+    ) -> QPSolution:
+        r"""Solve $\min \tfrac12 z^\top H z + c^\top z$ s.t. $A z \le b$ iteratively, then polish.
+
+        Args:
+            H: Symmetric positive definite Hessian (only its symmetric part is used).
+            c: Linear cost.
+            A: Constraint matrix.
+            b: Right-hand side; rows with $b_i = +\infty$ are treated as absent.
+            row_mask: `False` where a row does not exist; `None` means every row exists.
+
+        Returns:
+            A `QPSolution` with status `solved`, `relaxed` or `max_iter`.
+
+        Raises:
+            ValueError: If a shape does not fit the problem form (checked before tracing).
+        """
+        H, c, A, b, mask = prepare_problem(H, c, A, b, row_mask)
+        dtype = H.dtype
+        k = A.shape[0]
+        W = Whitened(H, c, A, b)
+        if k == 0:
+            z = W.z_of(jnp.zeros((0,), dtype))
+            return QPSolution(z, jnp.zeros((0,), dtype), QPStatus.solved, jnp.zeros((), dtype))
+        w = jnp.asarray(self.relax_weight, dtype=dtype)
+        rtol = pivot_rtol(dtype)
+        sg = jax.lax.stop_gradient
+        M, r = sg(W.M), sg(W.r)
+        tol = feas_rtol(dtype) * residual_scale(r, mask)
+        lam, lam_prev = _fista(M, r, mask, self.num_iters)
+
+        active = mask & (lam > 0)
+        zeros = jnp.zeros((k,), dtype)
+        _, lam_pol, ok = kkt_solve(W, active, zeros, rtol)
+        lam_pol = sg(lam_pol)
+        solved = ok & (kkt_score(M, zeros, r, mask, active, lam_pol) <= tol)
+
+        # Farkas certificate (OSQP's primal infeasibility test on the last dual step).
+        delta = lam - lam_prev
+        dn = jnp.max(jnp.abs(delta))
+        At_delta = jnp.sqrt(jnp.maximum(delta @ M @ delta, 0))  # = ||L^{-1} A^T delta||
+        Vn = jnp.sqrt(jnp.max(jnp.where(mask, jnp.diagonal(M), 0)))
+        bt_delta = -(r @ delta)  # b^T delta when A^T delta = 0 (r = A z_u - b)
+        b_scale = 1 + jnp.max(jnp.where(mask, jnp.abs(r), 0))
+        infeasible = (
+            (~solved)
+            & (dn > 0)
+            & (At_delta <= self.infeas_tol * Vn * dn)
+            & (bt_delta <= -self.infeas_tol * b_scale * dn)
+        )
+        active_relax, converged = elastic_newton(W, b, mask, w, ~infeasible, self.max_relax_iter, rtol, tol)
+        sol = finish(W, A, b, mask, w, ~infeasible, active, active_relax, converged, rtol)
+        # finish() calls a non-relaxed result `solved`; it is only that when the polish passed.
+        status = QPStatus.where(solved | infeasible, sol.status, QPStatus.max_iter)
+        # A singular polished set (degenerate rows) gives no usable z: fall back to the iterate.
+        z_iter = W.z_of(jnp.where(mask, lam, 0))
+        use_iter = (~solved) & (~infeasible) & (~ok)
+        z = jnp.where(use_iter, z_iter, sol.z)
+        mult = jnp.where(use_iter, jnp.where(mask, lam, 0), sol.multipliers)
+        viol_any = jnp.maximum(jnp.max(jnp.where(mask, A @ z - b, 0), initial=0), 0)
+        viol = jnp.where(solved, jnp.zeros_like(w), viol_any)
+        return QPSolution(z, mult, status, viol)
+
+
+def _fista(
+    M: Float[Array, "k k"], r: Float[Array, " k"], mask: Bool[Array, " k"], num_iters: int
+) -> tuple[Float[Array, " k"], Float[Array, " k"]]:
+    r"""FISTA with adaptive restart on $\min_{\lambda\ge0,\ \lambda_{\bar{\text{mask}}} = 0} \tfrac12\lambda^\top M\lambda - r^\top\lambda$."""
+    Lc = jnp.max(jnp.sum(jnp.abs(M), axis=1))
+    step = 1 / jnp.where(Lc > 0, Lc, 1)
+    zero = jnp.zeros_like(r)
+
+    def body(_, carry):
+        lam, mu, t, _ = carry
+        grad = M @ mu - r
+        lam_new = jnp.where(mask, jnp.maximum(mu - step * grad, 0), 0)
+        t_new = 0.5 * (1 + jnp.sqrt(1 + 4 * t * t))
+        # Restart the momentum when the step goes uphill (O'Donoghue & Candès, gradient scheme).
+        restart = grad @ (lam_new - lam) > 0
+        beta = jnp.where(restart, 0, (t - 1) / t_new)
+        mu_new = lam_new + beta * (lam_new - lam)
+        t_new = jnp.where(restart, jnp.ones_like(t), t_new)
+        return lam_new, mu_new, t_new, lam
+
+    one = jnp.ones_like(r[0])
+    lam, _, _, lam_prev = jax.lax.fori_loop(0, num_iters, body, (zero, zero, one, zero))
+    return lam, lam_prev

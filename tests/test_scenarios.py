@@ -1,0 +1,80 @@
+"""Scenario files: validation at the boundary, the CLI, and the shipped files."""
+
+import json
+import subprocess
+import sys
+import tomllib
+
+import pytest
+
+from qpclbf_jax.experiments import available_scenarios, load_scenario, parse_scenario
+from qpclbf_jax.experiments._schema import SCENARIO_DIR
+
+
+def _base():
+    return tomllib.loads((SCENARIO_DIR / "e2.2-baseline-surface.toml").read_text())
+
+
+def test_shipped_scenarios_validate():
+    names = available_scenarios()
+    assert "e2.2-baseline-surface" in names
+    for name in names:
+        scenario = load_scenario(name)
+        assert scenario.proposals, f"{name} must list the values the thesis leaves unstated"
+
+
+@pytest.mark.parametrize(
+    "mutate, match",
+    [
+        (lambda d: d["controller"].update(gamma=-1.0), r"controller.gamma.*> 0"),
+        (lambda d: d["controller"].update(u_max=0.0), r"u_max.*> 0"),
+        (lambda d: d["controller"].update(robust_gain=-0.1), r"robust_gain.*>= 0"),
+        (lambda d: d["controller"].update(slack_weight="big"), r"slack_weight.*number"),
+        (lambda d: d["controller"].update(gain_typo=1.0), r"gain_typo.*unknown field"),
+        (lambda d: d.update(extra_table={}), r"extra_table.*unknown field"),
+        (lambda d: d["controller"].update(Q=[[1.0, 2.0], [2.0, 1.0]]), r"Q.*positive definite"),
+        (lambda d: d["controller"].update(Q=[[1.0, 0.0]]), r"Q.*2x2"),
+        (lambda d: d["simulation"].update(x0=[0.0, 0.0, 1.0]), r"x0.*2 numbers"),
+        (lambda d: d["simulation"].update(dt=-0.001), r"dt.*> 0"),
+        (lambda d: d["simulation"].update(save_every=7), r"save_every.*divisor"),
+        (lambda d: d["sweep"]["axes"].update(delta_b={"start": -1.5, "stop": 0.5, "num": 3}), r"delta_b.*\(-1, inf\)"),
+        (lambda d: d["sweep"]["axes"].update(delta_theta=[-1.0, 0.0]), r"delta_theta.*\(-1, inf\)"),
+        (lambda d: d["sweep"].update(metrics=["rmsee"]), r"metrics\[0\].*one of"),
+        (lambda d: d["variants"][1].update(label="QP-CLF (Kr=0)"), r"label.*duplicate"),
+        (lambda d: d["controller"].update(type="qp_magic"), r"type.*one of"),
+        (lambda d: d["controller"].update(v_max=2.0), r"v_max.*only meaningful"),
+    ],
+)
+def test_bad_scenarios_name_the_field(mutate, match):
+    data = _base()
+    mutate(data)
+    with pytest.raises(ValueError, match=match):
+        parse_scenario(data)
+
+
+def test_unknown_scenario_name():
+    with pytest.raises(ValueError, match="unknown scenario"):
+        load_scenario("no-such-scenario")
+
+
+def test_cli_check_rejects_bad_file(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text((SCENARIO_DIR / "e2.2-baseline-surface.toml").read_text().replace("u_max = 3.0", "u_max = -3.0"))
+    out = subprocess.run([sys.executable, "-m", "qpclbf_jax.cli", "check", str(bad)], capture_output=True, text=True)
+    assert out.returncode == 2
+    assert "controller.u_max" in out.stderr or "u_max" in out.stderr
+
+
+def test_cli_quick_run_writes_json_and_png(tmp_path):
+    out = subprocess.run(
+        [sys.executable, "-m", "qpclbf_jax.cli", "run", "e2.2-baseline-surface", "--quick", "--out", str(tmp_path)],
+        capture_output=True, text=True, timeout=600,
+    )
+    assert out.returncode == 0, out.stderr
+    assert "RMSEx" in out.stdout and "claims" in out.stdout
+    doc = json.loads((tmp_path / "e2.2-baseline-surface.json").read_text())
+    assert doc["scenario"]["quick"] is True
+    assert set(doc["results"]) == {"QP-CLF (Kr=0)", "QP-CLF robust (Kr=1.2)"}
+    assert len(doc["results"]["QP-CLF (Kr=0)"]["rmse"]) == 3
+    assert (tmp_path / "e2.2-baseline-surface_rmse.png").stat().st_size > 10_000
+    assert all("held" in c for c in doc["claims"])
