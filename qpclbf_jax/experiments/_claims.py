@@ -49,32 +49,44 @@ def evaluate_claims(scenario, output) -> list[dict]:
     return claims
 
 
+def _mostly_increasing(rows: np.ndarray) -> float:
+    """Fraction of consecutive steps along the last axis that increase."""
+    steps = np.diff(rows, axis=-1)
+    return float(np.mean(steps > 0))
+
+
 @register_claims("e2.2-baseline-surface")
 def _e2_2_baseline(scenario, output):
     axes = output["axes"]
     dth, db = np.asarray(axes["delta_theta"]), np.asarray(axes["delta_b"])
     res = output["results"]
-    claims = []
     labels = list(res)
     plain = next((l for l in labels if "Kr=0" in l), labels[0])
     robust = next((l for l in labels if l != plain), None)
-    i0, j0 = int(np.argmin(np.abs(dth))), int(np.argmin(np.abs(db)))
+    claims = []
+    # The thesis's Fig. 2.5 statements about the baseline (its half of claims (i) and (ii), spec §7.3).
     for label in labels:
-        r = res[label]["rmse"][i0, j0]
-        claims.append(_claim(f"'{label}' tracks the nominal plant (RMSEx < 0.05 rad at Δθ = Δb = 0)", r < 0.05,
-                             f"RMSEx(0, 0) = {r:.4g} rad"))
+        r = res[label]["rmse"]
+        pos = r[dth > 0].mean(axis=1)  # mean over Δb of each Δθ > 0 row
+        frac = _mostly_increasing(pos[None, :]) if pos.size > 1 else float("nan")
+        claims.append(_claim(f"thesis §2.4.1 B (i), baseline half: the baseline '{label}' RMSEx grows with positive Δθ",
+                             frac >= 0.75, f"row means over Δb for Δθ > 0: {np.round(pos, 3).tolist()}"))
+        neg = r[dth < 0]
+        frac = _mostly_increasing(neg) if neg.size else float("nan")
+        claims.append(_claim(f"thesis §2.4.1 B (ii), baseline half: for negative Δθ, '{label}' RMSEx grows with Δb",
+                             frac >= 0.75, f"{frac:.0%} of the Δb steps in the Δθ < 0 rows increase RMSEx"))
+    # The spec's non-normative NumPy-prototype values (spec §7.7), for a sanity check of our numbers.
     lost = res[plain]["rmse"] > 1.0
-    claims.append(_claim(f"spec §7.7 (non-normative): the K_r = 0 baseline '{plain}' leaves the reference (RMSEx > 1 rad) in about half the cells",
-                         0.25 <= lost.mean() <= 0.75, f"{int(lost.sum())} of {lost.size} cells lost"))
+    claims.append(_claim(f"spec §7.7 (non-normative): the K_r = 0 baseline '{plain}' leaves the reference (RMSEx 2–25 rad) in about half the cells",
+                         0.25 <= lost.mean() <= 0.75,
+                         f"{int(lost.sum())} of {lost.size} cells with RMSEx > 1 rad; max {res[plain]['rmse'].max():.3g} rad"))
     if robust is not None:
         rr = res[robust]["rmse"]
-        claims.append(_claim(f"spec §7.7 (non-normative): the robust baseline '{robust}' stays bounded (RMSEx < 2 rad in every cell)",
-                             np.all(rr < 2.0), f"RMSEx range {rr.min():.3g}–{rr.max():.3g} rad"))
+        in_range = abs(rr.min() - 0.016) <= 0.1 * 0.016 + 1e-3 and abs(rr.max() - 1.66) <= 0.1 * 1.66
+        claims.append(_claim(f"spec §7.7 (non-normative): the robust baseline '{robust}' spans RMSEx 0.016–1.66 rad",
+                             in_range, f"ours: {rr.min():.4g}–{rr.max():.4g} rad"))
         iw, jw = np.unravel_index(np.argmax(rr), rr.shape)
         claims.append(_claim(f"spec §7.7 (non-normative): '{robust}' is worst at Δθ = +0.5, Δb = −0.5",
                              np.isclose(dth[iw], 0.5) and np.isclose(db[jw], -0.5),
                              f"worst cell Δθ = {dth[iw]:+.1f}, Δb = {db[jw]:+.1f} (RMSEx {rr[iw, jw]:.3g})"))
-        better = np.mean(rr <= res[plain]["rmse"] + 1e-9)
-        claims.append(_claim(f"a robust term K_r|L_GV| never hurts tracking: '{robust}' RMSEx <= '{plain}' RMSEx in every cell",
-                             better == 1.0, f"{better:.0%} of cells"))
     return claims

@@ -322,7 +322,7 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
         ValueError: For an unknown scenario name, a TOML syntax error, or an invalid field.
     """
     path = Path(name_or_path)
-    if not path.suffix:
+    if path.suffix != ".toml" and not path.exists():  # a shipped name (names contain dots: "e2.2-...")
         path = SCENARIO_DIR / f"{name_or_path}.toml"
         if not path.exists():
             raise ValueError(f"unknown scenario {str(name_or_path)!r}; shipped scenarios: {available_scenarios()}")

@@ -4,6 +4,7 @@ import abc
 from typing import ClassVar
 
 import equinox as eqx
+import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 
@@ -58,4 +59,4 @@ class AbstractSecondOrderPlant(AbstractPlant):
         """(2.5) with the disturbance in the input channel."""
         del t
         accel = self.drift(x) + self.input_gain(x) * u[0] + d[0]
-        return x.at[0].set(x[1]).at[1].set(accel)
+        return jnp.stack([x[1], accel.astype(x.dtype)])

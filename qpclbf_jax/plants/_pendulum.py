@@ -4,7 +4,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
-from .._misc import as_float
+from .._misc import as_float, as_inexact
 from ._base import AbstractSecondOrderPlant
 
 NOMINAL_THETA = (1.0, -1.0)
@@ -50,4 +50,6 @@ class InvertedPendulum(AbstractSecondOrderPlant):
 
         The same factor scales both components of $\theta$ (spec §8 #23: one scalar axis in Fig. 2.5).
         """
-        return InvertedPendulum(theta=(1.0 + as_float(delta_theta)) * self.theta, b=(1.0 + as_float(delta_b)) * self.b)
+        factor_theta = (1.0 + as_inexact(delta_theta)).astype(self.theta.dtype)
+        factor_b = (1.0 + as_inexact(delta_b)).astype(self.b.dtype)
+        return eqx.tree_at(lambda p: (p.theta, p.b), self, (factor_theta * self.theta, factor_b * self.b))

@@ -28,59 +28,80 @@ def _usum(x: Array, axis: int) -> Array:
 
 
 def _gi_native(V, y, M, b, mask, tol, max_iter: int, rtol: float):
-    r"""Goldfarb–Idnani on a batch with the batch axes last: `V (n, k, *B)`, `M (k, k, *B)`, ..."""
-    k = M.shape[0]
-    bshape = M.shape[2:]
-    rows = jnp.arange(k).reshape((k,) + (1,) * len(bshape))
-    eye = jnp.eye(k, dtype=bool).reshape((k, k) + (1,) * len(bshape))
-    diag = jnp.stack([M[i, i] for i in range(k)])
-    zeros_k = jnp.zeros_like(b)
+    r"""Goldfarb–Idnani on a batch with the batch axes last: `V (n, k, *B)`, `b (k, *B)`, ...
+
+    The active rows live in $m = \min(n, k)$ *slots* (the active set of the dual method is
+    always linearly independent, so it never has more rows than that), each holding its column
+    $V_i$, its row index and its multiplier. Per step this factorises the $m\times m$ Gram matrix
+    of the slots instead of the masked $k \times k$ matrix: 4x4 instead of 8x8 for $n=4$, $k=8$.
+    """
+    del M  # the slots hold the columns of V, which is all the method needs
+    n, k = V.shape[0], V.shape[1]
+    m = min(n, k)
+    bshape = V.shape[2:]
+    ex = (1,) * len(bshape)
+    rows = jnp.arange(k).reshape((k,) + ex)
+    slots = jnp.arange(m).reshape((m,) + ex)
+    eye_m = jnp.eye(m, dtype=V.dtype).reshape((m, m) + ex)
     one = jnp.ones_like(tol)
-
-    def Vt(u):  # A z = V^T u, shape (k, *B)
-        return _usum(V * u[:, None], 0)
-
-    def Vl(lam):  # V lam, shape (n, *B)
-        return _usum(V * lam[None], 1)
+    zero = jnp.zeros_like(tol)
 
     def body(carry):
-        u, lam, S, p, done, infeasible, it = carry
+        u, lam_s, used, srow, Vs, p, lam_p, done, infeasible, it = carry
         stopped = done | infeasible
-        res = Vt(u) - b
-        viol = jnp.where(mask & ~S, res, -jnp.inf)
+        res = _usum(V * u[:, None], 0) - b  # (A z - b), (k, *B)
+        in_S = functools.reduce(jnp.logical_or, [used[s] & (srow[s] == rows) for s in range(m)])
+        viol = jnp.where(mask & ~in_S, res, -jnp.inf)
         need_new = p < 0
         p = jnp.where(need_new, jnp.argmax(viol, axis=0).astype(p.dtype), p)
+        lam_p = jnp.where(need_new, zero, lam_p)
         e_p = rows == p[None]
         done_now = need_new & (jnp.max(viol, axis=0) <= tol)
-        # Column p of M and V, and the row-p entries, by masked sums (no gathers).
-        col = _usum(jnp.where(e_p[None], M, 0), 1)
-        Vp = _usum(jnp.where(e_p[None], V, 0), 1)
+        Vp = _usum(jnp.where(e_p[None], V, 0), 1)  # column p of V without a gather, (n, *B)
         s_p = _usum(jnp.where(e_p, res, 0), 0)
-        Mpp = _usum(jnp.where(e_p, diag, 0), 0)
-        SS = S[:, None] & S[None, :]
-        dlam, _ = ldl_solve_lead(jnp.where(SS, M, eye.astype(M.dtype)), jnp.where(S, col, 0), rtol)
-        dlam = jnp.where(S, dlam, 0)
-        du = -(Vp - Vl(dlam))
+        Mpp = _usum(Vp * Vp, 0)
+        # Gram matrix of the used slots (identity on free slots) and the right-hand side V_S^T V_p.
+        used2 = used[:, None] & used[None, :]
+        G = jnp.where(used2, _usum(Vs[:, :, None] * Vs[:, None, :], 0), eye_m)
+        rhs = jnp.where(used, _usum(Vs * Vp[:, None], 0), 0)
+        dlam, _ = ldl_solve_lead(G, rhs, rtol)
+        dlam = jnp.where(used, dlam, 0)
+        du = -(Vp - _usum(Vs * dlam[None], 1))
         gamma = _usum(du * du, 0)
         dependent = gamma <= rtol * Mpp
         t_full = jnp.where(dependent, jnp.inf, s_p / jnp.where(dependent, one, gamma))
-        blocks = S & (dlam > 0)
-        ratios = jnp.where(blocks, lam / jnp.where(blocks, dlam, 1), jnp.inf)
+        blocks = used & (dlam > 0)
+        ratios = jnp.where(blocks, lam_s / jnp.where(blocks, dlam, 1), jnp.inf)
         l = jnp.argmin(ratios, axis=0)
         t_part = jnp.min(ratios, axis=0)
-        infeasible_now = (~done_now) & dependent & ~jnp.any(blocks, axis=0)
+        infeasible_now = (~stopped) & (~done_now) & dependent & ~jnp.any(blocks, axis=0)
         full = t_full <= t_part
         stop = stopped | done_now | infeasible_now
-        t = jnp.where(stop, 0, jnp.where(full, t_full, t_part))
-        u_new = u + jnp.where(dependent, 0, t)[None] * du
-        lam_new = jnp.where(S, lam - t[None] * dlam, lam) + jnp.where(e_p, t[None], 0)
-        drop = (~full)[None] & (rows == l[None])
-        add = full[None] & e_p
-        S_new = jnp.where(stop[None], S, (S | add) & ~drop)
-        lam_new = jnp.where(stop[None], lam, jnp.where(drop, 0, lam_new))
-        u_new = jnp.where(stop[None], u, u_new)
-        p_next = jnp.where(full | stop, -1, p)
-        return u_new, lam_new, S_new, p_next, done | done_now, infeasible | infeasible_now, it + 1
+        t = jnp.where(stop, zero, jnp.where(full, t_full, t_part))
+        u_new = u + jnp.where(dependent, zero, t)[None] * du
+        lam_s_new = jnp.where(used, lam_s - t[None] * dlam, lam_s)
+        lam_p_new = lam_p + t
+        # Full step: p enters the first free slot with its accumulated multiplier.
+        free = jnp.argmin(used, axis=0)
+        put = (full & ~stop)[None] & (slots == free[None])
+        drop = (~full & ~stop)[None] & (slots == l[None])
+        used_new = (used | put) & ~drop
+        lam_s_new = jnp.where(put, lam_p_new[None], jnp.where(drop, 0, lam_s_new))
+        srow_new = jnp.where(put, p[None], srow)
+        Vs_new = jnp.where(put[None], Vp[:, None], Vs)
+        keep = stop[None]
+        return (
+            jnp.where(keep, u, u_new),
+            jnp.where(keep, lam_s, lam_s_new),
+            jnp.where(keep, used, used_new),
+            srow_new,
+            Vs_new,
+            jnp.where(full | stop, -1, p),
+            jnp.where(stop, lam_p, lam_p_new),
+            done | done_now,
+            infeasible | infeasible_now,
+            it + 1,
+        )
 
     def cond(carry):
         *_, done, infeasible, it = carry
@@ -88,14 +109,19 @@ def _gi_native(V, y, M, b, mask, tol, max_iter: int, rtol: float):
 
     init = (
         -y,
-        zeros_k,
-        jnp.zeros(b.shape, bool),
+        jnp.zeros((m,) + bshape, V.dtype),
+        jnp.zeros((m,) + bshape, bool),
+        jnp.zeros((m,) + bshape, jnp.int32),
+        jnp.zeros((n, m) + bshape, V.dtype),
         jnp.full(bshape, -1, jnp.int32),
+        zero,
         jnp.zeros(bshape, bool),
         jnp.zeros(bshape, bool),
         jnp.array(0),
     )
-    _, _, S, _, done, infeasible, _ = jax.lax.while_loop(cond, body, init)
+    out = jax.lax.while_loop(cond, body, init)
+    _, _, used, srow, _, _, _, done, infeasible, _ = out
+    S = functools.reduce(jnp.logical_or, [used[s] & (srow[s] == rows) for s in range(m)])
     return S, ~infeasible, done | infeasible
 
 

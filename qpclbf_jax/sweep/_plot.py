@@ -43,7 +43,7 @@ def plot_surfaces(
 
     x_values, y_values = np.asarray(x_values), np.asarray(y_values)
     n = len(surfaces)
-    fig = plt.figure(figsize=(5.0 * max(n, 2), 9.0))
+    fig = plt.figure(figsize=(6.5 * max(n, 2), 11.0))
     X, Y = np.meshgrid(x_values, y_values, indexing="ij")
     ax3d = fig.add_subplot(2, 1, 1, projection="3d")
     colours = ["tab:blue", "tab:red", "tab:green", "tab:orange", "tab:purple"]
@@ -59,18 +59,17 @@ def plot_surfaces(
     finite = all_z[np.isfinite(all_z)]
     lo, hi = (float(finite.min()), float(finite.max())) if finite.size else (0.0, 1.0)
     norm = LogNorm(vmin=max(lo, 1e-12), vmax=max(hi, 1e-11)) if log_z else Normalize(vmin=lo, vmax=hi if hi > lo else lo + 1)
+    dx = (x_values[-1] - x_values[0]) / max(len(x_values) - 1, 1) if len(x_values) > 1 else 1.0
+    dy = (y_values[-1] - y_values[0]) / max(len(y_values) - 1, 1) if len(y_values) > 1 else 1.0
+    # Cell edges, so that each value sits at the centre of its own cell.
+    extent = [x_values[0] - dx / 2, x_values[-1] + dx / 2, y_values[0] - dy / 2, y_values[-1] + dy / 2]
     for k, (label, Z) in enumerate(surfaces):
         ax = fig.add_subplot(2, n, n + k + 1)
-        im = ax.imshow(Z.T, origin="lower", aspect="auto", norm=norm, cmap="viridis",
-                       extent=[x_values[0], x_values[-1], y_values[0], y_values[-1]] if len(x_values) > 1 and len(y_values) > 1 else None)
-        if Z.size <= 144 and len(x_values) > 1 and len(y_values) > 1:
-            dx = (x_values[-1] - x_values[0]) / max(len(x_values) - 1, 1)
-            dy = (y_values[-1] - y_values[0]) / max(len(y_values) - 1, 1)
+        im = ax.imshow(np.asarray(Z).T, origin="lower", aspect="auto", norm=norm, cmap="viridis", extent=extent)
+        if Z.size <= 144:
             for i, xv in enumerate(x_values):
                 for j, yv in enumerate(y_values):
-                    ax.text(xv, yv, f"{Z[i, j]:.3g}", ha="center", va="center", fontsize=5, color="w")
-            ax.set_xlim(x_values[0] - dx / 2, x_values[-1] + dx / 2)
-            ax.set_ylim(y_values[0] - dy / 2, y_values[-1] + dy / 2)
+                    ax.text(xv, yv, f"{Z[i, j]:.2g}", ha="center", va="center", fontsize=6, color="w")
         ax.set_xlabel(x_label)
         ax.set_ylabel(y_label)
         ax.set_title(f"{label}: {z_label}")
