@@ -26,7 +26,7 @@ class ProjectedGradientQP(AbstractQPSolver):
 
     **Status.** `solved` when the polished point satisfies the KKT conditions to the tolerance
     of `ActiveSetQP`. Otherwise, if the last dual step is a Farkas certificate of infeasibility
-    ($\delta = \lambda_T - \lambda_{T-1}$ with $\lVert A^\top\delta\rVert$ small and
+    ($\delta = \lambda_T - \lambda_{T/2}$, at least a quarter of $\lVert\lambda_T\rVert_\infty$, with $\lVert A^\top\delta\rVert$ small and
     $b^\top\delta < 0$, the test of OSQP), the elastic relaxation of `ActiveSetQP`
     ($\min \tfrac12 z^\top Hz + c^\top z + \tfrac w2\lVert s\rVert^2$ s.t. $Az - s \le b$) is solved
     exactly and the status is `relaxed`; else the polished point (or the last iterate, when the
@@ -85,7 +85,7 @@ class ProjectedGradientQP(AbstractQPSolver):
         sg = jax.lax.stop_gradient
         M, r = sg(W.M), sg(W.r)
         tol = feas_rtol(dtype) * residual_scale(r, mask)
-        lam, lam_prev = _fista(M, r, mask, self.num_iters)
+        lam, lam_half = _fista(M, r, mask, self.num_iters)
 
         active = mask & (lam > 0)
         zeros = jnp.zeros((k,), dtype)
@@ -93,9 +93,12 @@ class ProjectedGradientQP(AbstractQPSolver):
         lam_pol = sg(lam_pol)
         solved = ok & (kkt_score(M, zeros, r, mask, active, lam_pol) <= tol)
 
-        # Farkas certificate (OSQP's primal infeasibility test on the last dual step).
-        delta = lam - lam_prev
+        # Farkas certificate (OSQP's primal infeasibility test) on the dual drift over the second
+        # half of the budget. On an infeasible QP the dual iterates diverge linearly, so the drift
+        # is about half of |lambda_T|; requiring that rules out a merely slow convergence.
+        delta = lam - lam_half
         dn = jnp.max(jnp.abs(delta))
+        drifting = dn >= 0.25 * jnp.max(jnp.abs(lam))
         At_delta = jnp.sqrt(jnp.maximum(delta @ M @ delta, 0))  # = ||L^{-1} A^T delta||
         Vn = jnp.sqrt(jnp.max(jnp.where(mask, jnp.diagonal(M), 0)))
         bt_delta = -(r @ delta)  # b^T delta when A^T delta = 0 (r = A z_u - b)
@@ -103,6 +106,7 @@ class ProjectedGradientQP(AbstractQPSolver):
         infeasible = (
             (~solved)
             & (dn > 0)
+            & drifting
             & (At_delta <= self.infeas_tol * Vn * dn)
             & (bt_delta <= -self.infeas_tol * b_scale * dn)
         )
@@ -123,7 +127,10 @@ class ProjectedGradientQP(AbstractQPSolver):
 def _fista(
     M: Float[Array, "k k"], r: Float[Array, " k"], mask: Bool[Array, " k"], num_iters: int
 ) -> tuple[Float[Array, " k"], Float[Array, " k"]]:
-    r"""FISTA with adaptive restart on $\min_{\lambda\ge0,\ \lambda_{\bar{\text{mask}}} = 0} \tfrac12\lambda^\top M\lambda - r^\top\lambda$."""
+    r"""FISTA with adaptive restart on $\min_{\lambda\ge0,\ \lambda_{\bar{\text{mask}}} = 0} \tfrac12\lambda^\top M\lambda - r^\top\lambda$.
+
+    Returns the last iterate and the one at half the budget (for the infeasibility test).
+    """
     Lc = jnp.max(jnp.sum(jnp.abs(M), axis=1))
     step = 1 / jnp.where(Lc > 0, Lc, 1)
     zero = jnp.zeros_like(r)
@@ -141,5 +148,8 @@ def _fista(
         return lam_new, mu_new, t_new, lam
 
     one = jnp.ones_like(r[0])
-    lam, _, _, lam_prev = jax.lax.fori_loop(0, num_iters, body, (zero, zero, one, zero))
-    return lam, lam_prev
+    half = num_iters // 2
+    carry = jax.lax.fori_loop(0, half, body, (zero, zero, one, zero))
+    lam_half = carry[0]
+    lam, *_ = jax.lax.fori_loop(half, num_iters, body, carry)
+    return lam, lam_half
