@@ -42,7 +42,8 @@ def test_shipped_scenarios_validate():
         (lambda d: d["sweep"].update(metrics=["rmsee"]), r"metrics\[0\].*one of"),
         (lambda d: d["variants"][1].update(label="QP-CLF (Kr=0)"), r"label.*duplicate"),
         (lambda d: d["controller"].update(type="qp_magic"), r"type.*one of"),
-        (lambda d: d["controller"].update(v_max=2.0), r"v_max.*only meaningful"),
+        (lambda d: d["controller"].update(v_max=2.0), r"controller.v_max.*unknown field"),
+        (lambda d: d["variants"][0].update(type="qp_clbf", v_min=1.0, v_max=0.5), r"variants\[0\].v_max.*v_max > v_min"),
     ],
 )
 def test_bad_scenarios_name_the_field(mutate, match):

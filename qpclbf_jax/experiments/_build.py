@@ -4,10 +4,8 @@ import diffrax
 import jax
 import jax.numpy as jnp
 
-from ..certificates import rapid_exponential_clf
-from ..controllers import QPCLBF, QPCLF
-from ..plants import InvertedPendulum
-from ..sim import RK4, GaussianNoise, RectangularPush, SinusoidDisturbance, SinusoidReference, SumDisturbance
+from ..sim import RK4, ConstantReference, GaussianNoise, RectangularPush, SinusoidDisturbance, SinusoidReference, SumDisturbance
+from ._registry import CONTROLLERS, PLANTS
 
 SOLVER_CLASSES = {
     "rk4": RK4,
@@ -19,26 +17,27 @@ SOLVER_CLASSES = {
 }
 
 
-def build_plant(spec: dict) -> InvertedPendulum:
+def build_plant(spec: dict):
     """The plant of a `[plant]` or `[model]` table."""
-    return InvertedPendulum(theta=jnp.asarray(spec["theta"]), b=spec["b"])
+    return PLANTS[spec["type"]].build(spec)
 
 
-def build_reference(spec: dict) -> SinusoidReference:
+def perturb_plant(plant_spec: dict, plant, **axis_values):
+    """Apply a sweep point to a plant (the plant type's `perturb`)."""
+    return PLANTS[plant_spec["type"]].perturb(plant, **axis_values)
+
+
+def build_reference(spec: dict):
     """The `[reference]` table."""
-    return SinusoidReference(spec["amplitude"], spec["angular_frequency"], spec["phase"], spec["offset"])
+    if spec["type"] == "constant":
+        return ConstantReference(jnp.asarray(spec["setpoint"]))
+    return SinusoidReference(jnp.asarray(spec["amplitude"]), jnp.asarray(spec["angular_frequency"]),
+                             jnp.asarray(spec["phase"]), jnp.asarray(spec["offset"]))
 
 
 def build_controller(spec: dict, model, reference):
     """One controller variant."""
-    clf = rapid_exponential_clf(jnp.asarray(spec["Q"]), spec["gamma"])
-    common = dict(reference=reference, model=model, clf=clf, robust_gain=spec["robust_gain"],
-                  slack_weight=spec["slack_weight"], u_max=spec["u_max"], b0=spec["b0"])
-    if spec["type"] == "qp_clf":
-        return QPCLF(**common)
-    if spec["type"] == "qp_clbf":
-        return QPCLBF(**common, barrier_gain=spec["barrier_gain"], v_min=spec["v_min"], v_max=spec["v_max"])
-    raise ValueError(f"controller type {spec['type']!r} is not implemented")
+    return CONTROLLERS[spec["type"]].build(spec, model, reference)
 
 
 def build_disturbance(specs: list[dict]):
@@ -46,11 +45,12 @@ def build_disturbance(specs: list[dict]):
     terms = []
     for spec in specs:
         if spec["type"] == "push":
-            terms.append(RectangularPush(spec["magnitude"], spec["start"], spec["duration"]))
+            terms.append(RectangularPush(jnp.asarray(spec["magnitude"]), spec["start"], spec["duration"]))
         elif spec["type"] == "sinusoid":
-            terms.append(SinusoidDisturbance(spec["amplitude"], spec["angular_frequency"], spec["phase"], spec["offset"]))
+            terms.append(SinusoidDisturbance(jnp.asarray(spec["amplitude"]), jnp.asarray(spec["angular_frequency"]),
+                                             jnp.asarray(spec["phase"]), jnp.asarray(spec["offset"])))
         else:
-            terms.append(GaussianNoise(jax.random.PRNGKey(spec["seed"]), spec["std"], spec["period"]))
+            terms.append(GaussianNoise(jax.random.PRNGKey(spec["seed"]), jnp.asarray(spec["std"]), spec["period"]))
     if not terms:
         return None
     return terms[0] if len(terms) == 1 else SumDisturbance(tuple(terms))
@@ -59,5 +59,5 @@ def build_disturbance(specs: list[dict]):
 def simulate_kwargs(sim: dict) -> dict:
     """Keyword arguments of `simulate` from the `[simulation]` table."""
     return dict(t_final=sim["t_final"], dt=sim["dt"], solver=SOLVER_CLASSES[sim["solver"]](),
-                substeps=sim["substeps"], save_every=sim["save_every"],
+                substeps=sim["substeps"], save_every=sim["save_every"], control=sim["control"],
                 metrics_window=tuple(sim["metrics_window"]), divergence_bound=sim["divergence_bound"])

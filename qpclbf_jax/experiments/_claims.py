@@ -23,7 +23,8 @@ def register_claims(name: str):
 
 
 def _claim(text, held, detail):
-    return {"claim": text, "held": bool(held), "detail": detail}
+    """`held` is True/False, or None when the run cannot decide it (e.g. too few grid points)."""
+    return {"claim": text, "held": None if held is None else bool(held), "detail": detail}
 
 
 def _input_bound_claims(scenario, output):
@@ -68,13 +69,14 @@ def _e2_2_baseline(scenario, output):
     for label in labels:
         r = res[label]["rmse"]
         pos = r[dth > 0].mean(axis=1)  # mean over Δb of each Δθ > 0 row
-        frac = _mostly_increasing(pos[None, :]) if pos.size > 1 else float("nan")
+        frac = _mostly_increasing(pos[None, :]) if pos.size > 1 else None
         claims.append(_claim(f"thesis §2.4.1 B (i), baseline half: the baseline '{label}' RMSEx grows with positive Δθ",
-                             frac >= 0.75, f"row means over Δb for Δθ > 0: {np.round(pos, 3).tolist()}"))
+                             None if frac is None else frac >= 0.75, f"row means over Δb for Δθ > 0: {np.round(pos, 3).tolist()}"))
         neg = r[dth < 0]
-        frac = _mostly_increasing(neg) if neg.size else float("nan")
+        frac = _mostly_increasing(neg) if neg.size and neg.shape[1] > 1 else None
         claims.append(_claim(f"thesis §2.4.1 B (ii), baseline half: for negative Δθ, '{label}' RMSEx grows with Δb",
-                             frac >= 0.75, f"{frac:.0%} of the Δb steps in the Δθ < 0 rows increase RMSEx"))
+                             None if frac is None else frac >= 0.75,
+                             "n/a" if frac is None else f"{frac:.0%} of the Δb steps in the Δθ < 0 rows increase RMSEx"))
     # The spec's non-normative NumPy-prototype values (spec §7.7), for a sanity check of our numbers.
     lost = res[plain]["rmse"] > 1.0
     claims.append(_claim(f"spec §7.7 (non-normative): the K_r = 0 baseline '{plain}' leaves the reference (RMSEx 2–25 rad) in about half the cells",

@@ -13,7 +13,8 @@ import numpy as np
 
 from ..sim import simulate
 from ..sweep import grid_sweep, plot_surfaces
-from ._build import build_controller, build_disturbance, build_plant, build_reference, simulate_kwargs
+from ._build import build_controller, build_disturbance, build_plant, build_reference, perturb_plant, simulate_kwargs
+from ._registry import RUNNERS, register_runner
 from ._claims import evaluate_claims
 
 METRIC_LABELS = {
@@ -73,6 +74,7 @@ def _environment():
             "x64": bool(jax.config.jax_enable_x64), "date": time.strftime("%Y-%m-%d %H:%M:%S")}
 
 
+@register_runner("surface")
 def run_surface(scenario, out_dir: Path, progress: Progress):
     """The surface runner: every variant over the Δθ × Δb grid, one vmapped call each."""
     plant0, model = build_plant(scenario.plant), build_plant(scenario.model)
@@ -87,8 +89,8 @@ def run_surface(scenario, out_dir: Path, progress: Progress):
     for i, variant in enumerate(scenario.variants):
         controller = build_controller(variant, model, reference)
 
-        def cell(delta_theta, delta_b, controller=controller):
-            plant = plant0.perturbed(delta_theta, delta_b)
+        def cell(controller=controller, **point):
+            plant = perturb_plant(scenario.plant, plant0, **point)
             return simulate(plant, controller, x0, disturbance=disturbance, **kwargs).metrics
 
         progress(f"variant {i + 1}/{len(scenario.variants)} '{variant['label']}': {num_cells} cells x {steps} steps "
@@ -102,19 +104,25 @@ def run_surface(scenario, out_dir: Path, progress: Progress):
         progress(f"  done in {elapsed:.1f} s ({num_cells * steps / elapsed:,.0f} sim-steps/s incl. compile)")
         results[variant["label"]] = _metrics_to_numpy(grid.outputs)
     axis_values = {k: np.asarray(v) for k, v in axes.items()}
+    names = list(axis_values)
     figures = []
     for metric in scenario.sweep["metrics"]:
         path = out_dir / f"{scenario.name}_{metric}.png"
-        plot_surfaces(axis_values["delta_theta"], axis_values["delta_b"],
-                      [(label, res[metric]) for label, res in results.items()],
-                      x_label="Δθ", y_label="Δb", z_label=METRIC_LABELS[metric],
-                      title=f"{scenario.title} ({scenario.figure})", path=path,
-                      log_z=metric == "rmse" and any(np.nanmax(r[metric]) / max(np.nanmin(r[metric]), 1e-12) > 50 for r in results.values()))
+        surfaces = [(label, res[metric]) for label, res in results.items()]
+        if len(names) == 1:  # a line: plot it as a one-row surface
+            x, y, surfaces = axis_values[names[0]], np.zeros(1), [(lbl, z[:, None]) for lbl, z in surfaces]
+            y_name = "-"
+        else:
+            x, y, y_name = axis_values[names[0]], axis_values[names[1]], names[1]
+        spread = any(np.nanmax(r[metric]) / max(np.nanmin(r[metric]), 1e-12) > 50 for r in results.values())
+        plot_surfaces(x, y, surfaces, x_label=names[0], y_label=y_name, z_label=METRIC_LABELS[metric],
+                      title=f"{scenario.title} ({scenario.figure})", path=path, log_z=metric == "rmse" and spread)
         figures.append(path.name)
     return {"axes": {k: v.tolist() for k, v in axis_values.items()}, "results": results, "timings": timings,
             "figures": figures}
 
 
+@register_runner("single")
 def run_single(scenario, out_dir: Path, progress: Progress):
     """The single-run runner: each variant once, with trajectory plots."""
     from ._plots import plot_trajectories
@@ -171,11 +179,17 @@ def format_table(scenario, output) -> str:
                 row += f"{np.nanmin(v):>8.3g} /{np.nanmedian(v):>7.3g} /{np.nanmax(v):>7.3g}"
             lines.append(row)
         first = metrics[0]
+        names = list(axes)
         for label, res in output["results"].items():
-            lines += ["", f"{METRIC_LABELS[first]} of '{label}' (rows Δθ, columns Δb):",
-                      "  Δθ\\Δb " + "".join(f"{b:>7.1f}" for b in axes["delta_b"])]
-            for i, dth in enumerate(axes["delta_theta"]):
-                lines.append(f"  {dth:>+5.1f} " + "".join(f"{res[first][i, j]:>7.3f}" for j in range(len(axes["delta_b"]))))
+            values = np.asarray(res[first])
+            if len(names) == 1:
+                lines += ["", f"{METRIC_LABELS[first]} of '{label}' along {names[0]}:",
+                          "  " + "".join(f"{a:>8.3g}" for a in axes[names[0]]), "  " + "".join(f"{v:>8.3f}" for v in values)]
+                continue
+            lines += ["", f"{METRIC_LABELS[first]} of '{label}' (rows {names[0]}, columns {names[1]}):",
+                      f"  {'':>7}" + "".join(f"{b:>7.3g}" for b in axes[names[1]])]
+            for i, a in enumerate(axes[names[0]]):
+                lines.append(f"  {a:>+7.3g}" + "".join(f"{values[i, j]:>7.3f}" for j in range(len(axes[names[1]]))))
     else:
         names = ["rmse", "rmse_rate", "rms_u", "peak_u", "barrier_violation", "relaxed_fraction"]
         lines.append(f"{'variant':<28}" + "".join(f"{METRIC_LABELS[m]:>26}" for m in names))
@@ -183,8 +197,11 @@ def format_table(scenario, output) -> str:
             lines.append(f"{label:<28}" + "".join(f"{float(np.ravel(res[m])[0]):>26.4g}" for m in names))
     if output.get("claims"):
         lines += ["", "claims (evaluated on our numbers):"]
+        if output.get("quick"):
+            lines.append("  (quick run: reduced horizon and grid, so these are NOT the thesis comparison)")
+        verdict = {True: "held", False: "NOT held", None: "n/a"}
         for c in output["claims"]:
-            lines.append(f"  [{'held' if c['held'] else 'NOT held'}] {c['claim']} — {c['detail']}")
+            lines.append(f"  [{verdict[c['held']]}] {c['claim']} — {c['detail']}")
     return "\n".join(lines)
 
 
@@ -202,9 +219,10 @@ def run_scenario(scenario, out_dir, *, quick: bool = False, progress: Progress |
         scenario = quick_version(scenario)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    runner = {"surface": run_surface, "single": run_single}[scenario.runner]
+    runner = RUNNERS[scenario.runner]
     output = runner(scenario, out_dir, progress)
     output["claims"] = evaluate_claims(scenario, output)
+    output["quick"] = quick
     document = {
         "scenario": {"name": scenario.name, "title": scenario.title, "figure": scenario.figure,
                      "description": scenario.description, "source": Path(scenario.source).name, "quick": quick,

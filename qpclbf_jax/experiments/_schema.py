@@ -2,18 +2,21 @@
 
 A scenario file has these tables (unknown tables or fields are errors):
 
-- `[scenario]`: `name`, `title`, `figure`, `runner` (`"single"` or `"surface"`), `description`;
-- `[plant]`: the true plant (`type = "pendulum"`, `theta`, `b`);
-- `[model]`: the nominal model the controllers use (same fields as `[plant]`);
+- `[scenario]`: `name`, `title`, `figure`, `runner`, `description`;
+- `[plant]`: the true plant (`type` plus that type's fields, e.g. `pendulum`: `theta`, `b`);
+- `[model]`: the nominal model the controllers use (same form as `[plant]`);
 - `[controller]`: `type` and gains; `[[variants]]` lists several controllers to compare, each a
-  `label` plus overrides of `[controller]` fields;
+  `label` plus overrides of `[controller]` fields (a variant may change `type`);
 - `[reference]`, `[simulation]`, `[[disturbance]]`;
-- `[sweep]`: for the surface runner, `axes` (`delta_theta`, `delta_b` value lists or
-  `{start, stop, num}`) and which `metrics` to plot;
-- `[proposals]`: every value the thesis leaves unstated, `key = "one-line reason"`.
+- `[sweep]`: `axes` (the plant type's uncertainty axes: value lists or `{start, stop, num}`) and
+  the `metrics` to plot;
+- `[experiment]`: runner-specific settings (validated by the runner);
+- `[thesis]`: what the thesis reports, for the report; `[proposals]`: every value the thesis
+  leaves unstated, `key = "one-line reason"`.
+
+Plant and controller types are registered by the chapter modules (see `_registry.py`).
 """
 
-import math
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -21,211 +24,102 @@ from typing import Any
 
 import numpy as np
 
-CONTROLLER_TYPES = ("qp_clf", "qp_clbf")
-SOLVERS = ("rk4", "euler", "heun", "midpoint", "tsit5", "ralston")
-RUNNERS = ("single", "surface")
+from ._registry import CONTROLLERS, PLANTS, REQUIRED, RUNNERS, Field, check_field, check_table, fail
+
 METRIC_NAMES = ("rmse", "rmse_rate", "rms_u", "peak_u", "barrier_violation", "barrier_violation_integral",
                 "saturation_fraction", "relaxed_fraction")
-SWEEP_AXES = ("delta_theta", "delta_b")
+SOLVERS = ("rk4", "euler", "heun", "midpoint", "tsit5", "ralston")
 
-
-def _fail(where: str, message: str):
-    raise ValueError(f"scenario field `{where}`: {message}")
-
-
-def _number(where, value, *, positive=False, nonnegative=False, nonzero=False, integer=False):
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        _fail(where, f"expected a number, got {type(value).__name__} {value!r}")
-    if integer and not (isinstance(value, int) or float(value).is_integer()):
-        _fail(where, f"expected an integer, got {value!r}")
-    if not math.isfinite(value):
-        _fail(where, f"expected a finite number, got {value!r}")
-    if positive and not value > 0:
-        _fail(where, f"expected a value > 0, got {value!r}")
-    if nonnegative and not value >= 0:
-        _fail(where, f"expected a value >= 0, got {value!r}")
-    if nonzero and value == 0:
-        _fail(where, "expected a nonzero value, got 0")
-    return int(value) if integer else float(value)
-
-
-def _vector(where, value, length=None):
-    if not isinstance(value, list) or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value):
-        _fail(where, f"expected a list of numbers, got {value!r}")
-    if length is not None and len(value) != length:
-        _fail(where, f"expected a list of {length} numbers, got {len(value)}")
-    if not all(math.isfinite(v) for v in value):
-        _fail(where, f"expected finite numbers, got {value!r}")
-    return [float(v) for v in value]
-
-
-def _string(where, value, choices=None):
-    if not isinstance(value, str):
-        _fail(where, f"expected a string, got {type(value).__name__} {value!r}")
-    if choices is not None and value not in choices:
-        _fail(where, f"expected one of {list(choices)}, got {value!r}")
-    return value
-
-
-def _table(where, value):
-    if not isinstance(value, dict):
-        _fail(where, f"expected a table, got {type(value).__name__}")
-    return value
-
-
-def _known(where, table, allowed):
-    unknown = sorted(set(table) - set(allowed))
-    if unknown:
-        _fail(f"{where}.{unknown[0]}", f"unknown field; expected one of {sorted(allowed)}")
-
-
-def _spd(where, value, n):
-    if not isinstance(value, list) or len(value) != n:
-        _fail(where, f"expected a {n}x{n} matrix (list of {n} lists)")
-    rows = [_vector(f"{where}[{i}]", row, n) for i, row in enumerate(value)]
-    m = np.asarray(rows)
-    if not np.allclose(m, m.T):
-        _fail(where, "expected a symmetric matrix")
-    if np.min(np.linalg.eigvalsh(m)) <= 0:
-        _fail(where, "expected a positive definite matrix")
-    return rows
-
-
-PLANT_FIELDS = {"type", "theta", "b"}
-CONTROLLER_FIELDS = {"type", "gamma", "Q", "robust_gain", "slack_weight", "u_max", "b0", "barrier_gain", "v_min", "v_max"}
-REFERENCE_FIELDS = {"type", "amplitude", "angular_frequency", "phase", "offset"}
-SIMULATION_FIELDS = {"t_final", "dt", "x0", "solver", "substeps", "save_every", "metrics_window", "divergence_bound"}
-DISTURBANCE_FIELDS = {"push": {"type", "magnitude", "start", "duration"},
-                      "sinusoid": {"type", "amplitude", "angular_frequency", "phase", "offset"},
-                      "noise": {"type", "std", "period", "seed"}}
-SCENARIO_FIELDS = {"name", "title", "figure", "runner", "description"}
+SCENARIO_FIELDS = {
+    "name": Field("string", REQUIRED),
+    "title": Field("string", ""),
+    "figure": Field("string", ""),
+    "runner": Field("string", "single"),
+    "description": Field("string", ""),
+}
+REFERENCE_TYPES = {
+    "sinusoid": {"amplitude": Field("vector", [0.5]), "angular_frequency": Field("vector", [1.0], nonnegative=True),
+                 "phase": Field("vector", [0.0]), "offset": Field("vector", [0.0])},
+    "constant": {"setpoint": Field("vector", [0.0])},
+}
+SIMULATION_FIELDS = {
+    "t_final": Field("number", 50.0, positive=True),
+    "dt": Field("number", 1e-3, positive=True),
+    "x0": Field("vector", REQUIRED),
+    "solver": Field("string", "rk4", choices=SOLVERS),
+    "substeps": Field("int", 1, positive=True),
+    "save_every": Field("int", 10, positive=True),
+    "metrics_window": Field("vector", None, length=2),
+    "divergence_bound": Field("number", 1e6, positive=True),
+    "control": Field("string", "zoh", choices=("zoh", "continuous")),
+}
+DISTURBANCE_TYPES = {
+    "push": {"magnitude": Field("vector", REQUIRED), "start": Field("number", 0.0, nonnegative=True),
+             "duration": Field("number", 0.2, positive=True)},
+    "sinusoid": {"amplitude": Field("vector", REQUIRED), "angular_frequency": Field("vector", [1.0]),
+                 "phase": Field("vector", [0.0]), "offset": Field("vector", [0.0])},
+    "noise": {"std": Field("vector", REQUIRED, nonnegative=True), "period": Field("number", 1e-3, positive=True),
+              "seed": Field("int", 0, nonnegative=True)},
+}
 TOP_LEVEL = {"scenario", "plant", "model", "controller", "variants", "reference", "simulation", "disturbance", "sweep",
-             "proposals", "thesis"}
+             "experiment", "proposals", "thesis"}
 
 
-def _plant(where, table):
-    table = _table(where, table)
-    _known(where, table, PLANT_FIELDS)
-    _string(f"{where}.type", table.get("type", "pendulum"), ("pendulum",))
-    return {"type": "pendulum", "theta": _vector(f"{where}.theta", table.get("theta", [1.0, -1.0]), 2),
-            "b": _number(f"{where}.b", table.get("b", 1.0), nonzero=True)}
+def _typed(where: str, table, registry: dict, default_type: str | None = None, extra=()):
+    """A table with a `type` selecting its field list in `registry`."""
+    if not isinstance(table, dict):
+        fail(where, f"expected a table, got {type(table).__name__}")
+    kind = table.get("type", default_type)
+    if kind is None:
+        fail(f"{where}.type", f"required; expected one of {sorted(registry)}")
+    kind = check_field(f"{where}.type", kind, Field("string", choices=tuple(sorted(registry))))
+    fields = registry[kind] if isinstance(registry[kind], dict) else registry[kind].fields
+    spec = check_table(where, {k: v for k, v in table.items() if k != "type"}, fields, extra_allowed=extra)
+    spec["type"] = kind
+    return spec
 
 
-def _controller(where, table):
-    table = _table(where, table)
-    _known(where, table, CONTROLLER_FIELDS | {"label"})
-    kind = _string(f"{where}.type", table.get("type"), CONTROLLER_TYPES) if "type" in table else _fail(
-        f"{where}.type", f"required; expected one of {list(CONTROLLER_TYPES)}")
-    out = {"type": kind}
-    out["gamma"] = _number(f"{where}.gamma", table.get("gamma", 2.0), positive=True)
-    out["Q"] = _spd(f"{where}.Q", table.get("Q", [[1.0, 0.0], [0.0, 1.0]]), 2)
-    out["robust_gain"] = _number(f"{where}.robust_gain", table.get("robust_gain", 0.0), nonnegative=True)
-    out["slack_weight"] = _number(f"{where}.slack_weight", table.get("slack_weight", 100.0), positive=True)
-    out["u_max"] = _number(f"{where}.u_max", table.get("u_max", 3.0), positive=True)
-    out["b0"] = _number(f"{where}.b0", table.get("b0", 1.0), nonzero=True)
-    if kind == "qp_clbf":
-        out["barrier_gain"] = _number(f"{where}.barrier_gain", table.get("barrier_gain", 100.0), positive=True)
-        out["v_min"] = _number(f"{where}.v_min", table.get("v_min", -1.0))
-        out["v_max"] = _number(f"{where}.v_max", table.get("v_max", 1.0))
-        if not out["v_max"] > out["v_min"]:
-            _fail(f"{where}.v_max", f"expected v_max > v_min = {out['v_min']}, got {out['v_max']}")
-    else:
-        for key in ("barrier_gain", "v_min", "v_max"):
-            if key in table:
-                _fail(f"{where}.{key}", f"only meaningful for type 'qp_clbf', not {kind!r}")
-    return out
-
-
-def _reference(where, table):
-    table = _table(where, table)
-    _known(where, table, REFERENCE_FIELDS)
-    _string(f"{where}.type", table.get("type", "sinusoid"), ("sinusoid",))
-    return {"type": "sinusoid",
-            "amplitude": _number(f"{where}.amplitude", table.get("amplitude", 0.5)),
-            "angular_frequency": _number(f"{where}.angular_frequency", table.get("angular_frequency", 1.0), nonnegative=True),
-            "phase": _number(f"{where}.phase", table.get("phase", 0.0)),
-            "offset": _number(f"{where}.offset", table.get("offset", 0.0))}
-
-
-def _simulation(where, table):
-    table = _table(where, table)
-    _known(where, table, SIMULATION_FIELDS)
-    out = {"t_final": _number(f"{where}.t_final", table.get("t_final", 50.0), positive=True),
-           "dt": _number(f"{where}.dt", table.get("dt", 1e-3), positive=True),
-           "x0": _vector(f"{where}.x0", table.get("x0", [0.0, 0.0]), 2),
-           "solver": _string(f"{where}.solver", table.get("solver", "rk4"), SOLVERS),
-           "substeps": _number(f"{where}.substeps", table.get("substeps", 1), positive=True, integer=True),
-           "save_every": _number(f"{where}.save_every", table.get("save_every", 10), positive=True, integer=True),
-           "divergence_bound": _number(f"{where}.divergence_bound", table.get("divergence_bound", 1e6), positive=True)}
-    steps = out["t_final"] / out["dt"]
+def _simulation(where, table, state_dim):
+    sim = check_table(where, table, SIMULATION_FIELDS)
+    if len(sim["x0"]) != state_dim:
+        fail(f"{where}.x0", f"expected a list of {state_dim} numbers (the plant's state), got {len(sim['x0'])}")
+    steps = sim["t_final"] / sim["dt"]
     if abs(steps - round(steps)) > 1e-6 * steps:
-        _fail(f"{where}.t_final", f"expected a whole number of control periods dt={out['dt']}, got t_final/dt={steps}")
-    if round(steps) % out["save_every"]:
-        _fail(f"{where}.save_every", f"expected a divisor of the {round(steps)} control steps, got {out['save_every']}")
-    window = table.get("metrics_window", [0.0, out["t_final"]])
-    window = _vector(f"{where}.metrics_window", window, 2)
+        fail(f"{where}.t_final", f"expected a whole number of control periods dt={sim['dt']}, got t_final/dt={steps}")
+    if round(steps) % sim["save_every"]:
+        fail(f"{where}.save_every", f"expected a divisor of the {round(steps)} control steps, got {sim['save_every']}")
+    window = sim["metrics_window"] or [0.0, sim["t_final"]]
     if not window[0] < window[1]:
-        _fail(f"{where}.metrics_window", f"expected [start, end] with start < end, got {window}")
-    out["metrics_window"] = window
-    return out
+        fail(f"{where}.metrics_window", f"expected [start, end] with start < end, got {window}")
+    sim["metrics_window"] = window
+    return sim
 
 
-def _disturbances(where, value):
+def _axis(where, value, lower):
     if isinstance(value, dict):
-        value = [value]
-    if not isinstance(value, list):
-        _fail(where, "expected an array of tables [[disturbance]]")
-    out = []
-    for i, item in enumerate(value):
-        w = f"{where}[{i}]"
-        item = _table(w, item)
-        kind = _string(f"{w}.type", item.get("type"), tuple(DISTURBANCE_FIELDS))
-        _known(w, item, DISTURBANCE_FIELDS[kind])
-        if kind == "push":
-            out.append({"type": kind, "magnitude": _number(f"{w}.magnitude", item.get("magnitude", 0.0)),
-                        "start": _number(f"{w}.start", item.get("start", 0.0), nonnegative=True),
-                        "duration": _number(f"{w}.duration", item.get("duration", 0.2), positive=True)})
-        elif kind == "sinusoid":
-            out.append({"type": kind, "amplitude": _number(f"{w}.amplitude", item.get("amplitude", 0.0)),
-                        "angular_frequency": _number(f"{w}.angular_frequency", item.get("angular_frequency", 1.0)),
-                        "phase": _number(f"{w}.phase", item.get("phase", 0.0)),
-                        "offset": _number(f"{w}.offset", item.get("offset", 0.0))})
-        else:
-            out.append({"type": kind, "std": _number(f"{w}.std", item.get("std", 0.0), nonnegative=True),
-                        "period": _number(f"{w}.period", item.get("period", 1e-3), positive=True),
-                        "seed": _number(f"{w}.seed", item.get("seed", 0), nonnegative=True, integer=True)})
-    return out
-
-
-def _axis(where, value):
-    if isinstance(value, dict):
-        _known(where, value, {"start", "stop", "num"})
-        start = _number(f"{where}.start", value.get("start"))
-        stop = _number(f"{where}.stop", value.get("stop"))
-        num = _number(f"{where}.num", value.get("num"), positive=True, integer=True)
-        values = np.round(np.linspace(start, stop, num), 12).tolist()
+        spec = check_table(where, value, {"start": Field("number", REQUIRED), "stop": Field("number", REQUIRED),
+                                          "num": Field("int", REQUIRED, positive=True)})
+        values = np.round(np.linspace(spec["start"], spec["stop"], spec["num"]), 12).tolist()
     else:
-        values = _vector(where, value)
+        values = check_field(where, value, Field("vector"))
         if not values:
-            _fail(where, "expected at least one value")
-    if min(values) <= -1.0:
-        _fail(where, f"multiplicative uncertainty must lie in (-1, inf) (the plant's sign must not flip), got min {min(values)}")
+            fail(where, "expected at least one value")
+    if lower is not None and min(values) <= lower:
+        fail(where, f"multiplicative uncertainty must lie in ({lower:g}, inf) (the plant's sign must not flip), got min {min(values)}")
     return values
 
 
-def _sweep(where, table):
-    table = _table(where, table)
-    _known(where, table, {"axes", "metrics"})
-    axes = _table(f"{where}.axes", table.get("axes", {}))
-    _known(f"{where}.axes", axes, SWEEP_AXES)
-    if set(axes) != set(SWEEP_AXES):
-        _fail(f"{where}.axes", f"expected both axes {list(SWEEP_AXES)}")
-    metrics = table.get("metrics", ["rmse", "rms_u"])
-    if not isinstance(metrics, list) or not metrics:
-        _fail(f"{where}.metrics", f"expected a non-empty list from {list(METRIC_NAMES)}")
-    for i, m in enumerate(metrics):
-        _string(f"{where}.metrics[{i}]", m, METRIC_NAMES)
-    return {"axes": {name: _axis(f"{where}.axes.{name}", axes[name]) for name in SWEEP_AXES}, "metrics": metrics}
+def _sweep(where, table, plant_type):
+    table = check_table(where, table, {"axes": Field("table", REQUIRED), "metrics": Field("list", ["rmse", "rms_u"], choices=METRIC_NAMES)})
+    axes = table["axes"]
+    allowed = plant_type.sweep_axes
+    unknown = sorted(set(axes) - set(allowed))
+    if unknown:
+        fail(f"{where}.axes.{unknown[0]}", f"unknown axis; this plant sweeps {sorted(allowed)}")
+    if not axes:
+        fail(f"{where}.axes", f"expected at least one axis from {sorted(allowed)}")
+    return {"axes": {name: _axis(f"{where}.axes.{name}", axes[name], allowed[name]) for name in axes},
+            "metrics": table["metrics"]}
 
 
 @dataclass
@@ -244,6 +138,7 @@ class Scenario:
     simulation: dict
     disturbances: list[dict]
     sweep: dict | None
+    experiment: dict
     proposals: dict[str, str]
     thesis: dict[str, Any] = field(default_factory=dict)
     source: str = ""
@@ -255,54 +150,83 @@ def parse_scenario(data: dict, source: str = "<dict>") -> Scenario:
     Raises:
         ValueError: Naming the first offending field and what was expected.
     """
-    data = _table("<root>", data)
-    _known("<root>", data, TOP_LEVEL)
+    from . import _chapters  # noqa: F401  (registers every chapter's plants, controllers and runners)
+
+    if not isinstance(data, dict):
+        fail("<root>", "expected a table")
+    unknown = sorted(set(data) - TOP_LEVEL)
+    if unknown:
+        fail(unknown[0], f"unknown field; expected one of {sorted(TOP_LEVEL)}")
     if "scenario" not in data:
-        _fail("scenario", "required table missing")
-    head = _table("scenario", data["scenario"])
-    _known("scenario", head, SCENARIO_FIELDS)
-    name = _string("scenario.name", head.get("name"))
-    runner = _string("scenario.runner", head.get("runner", "single"), RUNNERS)
+        fail("scenario", "required table missing")
+    head = check_table("scenario", data["scenario"], SCENARIO_FIELDS)
+    if head["runner"] not in RUNNERS:
+        fail("scenario.runner", f"expected one of {sorted(RUNNERS)}, got {head['runner']!r}")
+    if "plant" not in data:
+        fail("plant", "required table missing")
+    plant = _typed("plant", data["plant"], PLANTS)
+    plant_type = PLANTS[plant["type"]]
+    model = _typed("model", data.get("model", {"type": plant["type"]}), PLANTS)
     if "controller" not in data:
-        _fail("controller", "required table missing")
-    base = _table("controller", data["controller"])
+        fail("controller", "required table missing")
+    base = data["controller"]
+    if not isinstance(base, dict):
+        fail("controller", "expected a table")
+    # The base table is validated on its own first, so its errors name `controller.<field>`.
+    base_spec = _typed("controller", base, CONTROLLERS)
+    if CONTROLLERS[base_spec["type"]].check is not None:
+        CONTROLLERS[base_spec["type"]].check("controller", base_spec)
     variants_in = data.get("variants", [{}])
     if not isinstance(variants_in, list) or not variants_in:
-        _fail("variants", "expected a non-empty array of tables [[variants]]")
+        fail("variants", "expected a non-empty array of tables [[variants]]")
     variants, labels = [], set()
     for i, overrides in enumerate(variants_in):
-        overrides = _table(f"variants[{i}]", overrides)
+        if not isinstance(overrides, dict):
+            fail(f"variants[{i}]", "expected a table")
+        where = f"variants[{i}]" if "variants" in data else "controller"
         merged = {**base, **overrides}
-        label = merged.pop("label", None) or base.get("type", f"variant{i}")
+        if "type" in overrides and overrides["type"] in CONTROLLERS:
+            # A variant of another type keeps only the base fields that type has (its own typos still fail).
+            allowed = set(CONTROLLERS[overrides["type"]].fields) | {"type", "label"}
+            merged = {k: v for k, v in merged.items() if k in allowed or k in overrides}
+        label = merged.pop("label", None) or merged.get("type", f"variant{i}")
         if not isinstance(label, str):
-            _fail(f"variants[{i}].label", "expected a string")
+            fail(f"{where}.label", "expected a string")
         if label in labels:
-            _fail(f"variants[{i}].label", f"duplicate label {label!r}")
+            fail(f"{where}.label", f"duplicate label {label!r}")
         labels.add(label)
-        ctrl = _controller(f"variants[{i}]" if "variants" in data else "controller", merged)
+        ctrl = _typed(where, merged, CONTROLLERS)
+        check = CONTROLLERS[ctrl["type"]].check
+        if check is not None:
+            check(where, ctrl)
         ctrl["label"] = label
         variants.append(ctrl)
-    proposals = _table("proposals", data.get("proposals", {}))
+    proposals = data.get("proposals", {})
+    if not isinstance(proposals, dict):
+        fail("proposals", "expected a table of one-line reasons")
     for key, reason in proposals.items():
-        _string(f"proposals.{key}", reason)
-    sweep = _sweep("sweep", data["sweep"]) if "sweep" in data else None
-    if runner == "surface" and sweep is None:
-        _fail("sweep", "required for runner 'surface'")
+        check_field(f"proposals.{key}", reason, Field("string"))
+    disturbances_in = data.get("disturbance", [])
+    if isinstance(disturbances_in, dict):
+        disturbances_in = [disturbances_in]
+    if not isinstance(disturbances_in, list):
+        fail("disturbance", "expected an array of tables [[disturbance]]")
+    disturbances = [_typed(f"disturbance[{i}]", d, DISTURBANCE_TYPES) for i, d in enumerate(disturbances_in)]
+    sweep = _sweep("sweep", data["sweep"], plant_type) if "sweep" in data else None
+    if head["runner"] == "surface" and sweep is None:
+        fail("sweep", "required for runner 'surface'")
+    thesis = data.get("thesis", {})
+    if not isinstance(thesis, dict):
+        fail("thesis", "expected a table")
+    experiment = data.get("experiment", {})
+    if not isinstance(experiment, dict):
+        fail("experiment", "expected a table")
     return Scenario(
-        name=name,
-        title=_string("scenario.title", head.get("title", name)),
-        figure=_string("scenario.figure", head.get("figure", "")),
-        runner=runner,
-        description=_string("scenario.description", head.get("description", "")),
-        plant=_plant("plant", data.get("plant", {})),
-        model=_plant("model", data.get("model", {})),
-        variants=variants,
-        reference=_reference("reference", data.get("reference", {})),
-        simulation=_simulation("simulation", data.get("simulation", {})),
-        disturbances=_disturbances("disturbance", data.get("disturbance", [])),
-        sweep=sweep,
-        proposals=dict(proposals),
-        thesis=_table("thesis", data.get("thesis", {})),
+        name=head["name"], title=head["title"] or head["name"], figure=head["figure"], runner=head["runner"],
+        description=head["description"], plant=plant, model=model, variants=variants,
+        reference=_typed("reference", data.get("reference", {}), REFERENCE_TYPES, default_type="sinusoid"),
+        simulation=_simulation("simulation", data.get("simulation", {}), plant_type.state_dim),
+        disturbances=disturbances, sweep=sweep, experiment=experiment, proposals=dict(proposals), thesis=thesis,
         source=source,
     )
 
@@ -333,3 +257,5 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
     except tomllib.TOMLDecodeError as err:
         raise ValueError(f"scenario file {path.name}: TOML syntax error: {err}") from err
     return parse_scenario(data, source=str(path))
+
+

@@ -40,8 +40,8 @@ def _gi_native(V, y, M, b, mask, tol, max_iter: int, rtol: float):
     m = min(n, k)
     bshape = V.shape[2:]
     ex = (1,) * len(bshape)
-    rows = jnp.arange(k).reshape((k,) + ex)
-    slots = jnp.arange(m).reshape((m,) + ex)
+    rows = jnp.arange(k, dtype=jnp.int32).reshape((k,) + ex)
+    slots = jnp.arange(m, dtype=jnp.int32).reshape((m,) + ex)
     eye_m = jnp.eye(m, dtype=V.dtype).reshape((m, m) + ex)
     one = jnp.ones_like(tol)
     zero = jnp.zeros_like(tol)
@@ -50,10 +50,10 @@ def _gi_native(V, y, M, b, mask, tol, max_iter: int, rtol: float):
         u, lam_s, used, srow, Vs, p, lam_p, done, infeasible, it = carry
         stopped = done | infeasible
         res = _usum(V * u[:, None], 0) - b  # (A z - b), (k, *B)
-        in_S = functools.reduce(jnp.logical_or, [used[s] & (srow[s] == rows) for s in range(m)])
+        in_S = functools.reduce(jnp.logical_or, [used[s][None] & (srow[s][None] == rows) for s in range(m)])
         viol = jnp.where(mask & ~in_S, res, -jnp.inf)
         need_new = p < 0
-        p = jnp.where(need_new, jnp.argmax(viol, axis=0).astype(p.dtype), p)
+        p = jnp.where(need_new, jnp.argmax(viol, axis=0).astype(jnp.int32), p)
         lam_p = jnp.where(need_new, zero, lam_p)
         e_p = rows == p[None]
         done_now = need_new & (jnp.max(viol, axis=0) <= tol)
@@ -72,7 +72,7 @@ def _gi_native(V, y, M, b, mask, tol, max_iter: int, rtol: float):
         t_full = jnp.where(dependent, jnp.inf, s_p / jnp.where(dependent, one, gamma))
         blocks = used & (dlam > 0)
         ratios = jnp.where(blocks, lam_s / jnp.where(blocks, dlam, 1), jnp.inf)
-        l = jnp.argmin(ratios, axis=0)
+        l = jnp.argmin(ratios, axis=0).astype(jnp.int32)
         t_part = jnp.min(ratios, axis=0)
         infeasible_now = (~stopped) & (~done_now) & dependent & ~jnp.any(blocks, axis=0)
         full = t_full <= t_part
@@ -82,7 +82,7 @@ def _gi_native(V, y, M, b, mask, tol, max_iter: int, rtol: float):
         lam_s_new = jnp.where(used, lam_s - t[None] * dlam, lam_s)
         lam_p_new = lam_p + t
         # Full step: p enters the first free slot with its accumulated multiplier.
-        free = jnp.argmin(used, axis=0)
+        free = jnp.argmin(used, axis=0).astype(jnp.int32)
         put = (full & ~stop)[None] & (slots == free[None])
         drop = (~full & ~stop)[None] & (slots == l[None])
         used_new = (used | put) & ~drop
@@ -121,7 +121,7 @@ def _gi_native(V, y, M, b, mask, tol, max_iter: int, rtol: float):
     )
     out = jax.lax.while_loop(cond, body, init)
     _, _, used, srow, _, _, _, done, infeasible, _ = out
-    S = functools.reduce(jnp.logical_or, [used[s] & (srow[s] == rows) for s in range(m)])
+    S = functools.reduce(jnp.logical_or, [used[s][None] & (srow[s][None] == rows) for s in range(m)])
     return S, ~infeasible, done | infeasible
 
 

@@ -1,0 +1,7 @@
+"""State estimators: the kinematic Kalman filter and its fixed-point smoother."""
+
+from ._kalman import (
+    KalmanState as KalmanState,
+    KinematicKalmanFilter as KinematicKalmanFilter,
+    SmootherState as SmootherState,
+)

@@ -1,0 +1,150 @@
+r"""The fixed-capacity history stack of concurrent learning (Remark 5, Remark 9, (5.37)).
+
+Every CL-type law of the library (CL (2.41), NN-CL (2.61), CL on $[P, \Delta B]$ (3.39), RBF-CL
+(4.47), FCL (5.35)) records data points $(\Phi_i, y_i)$ — a regressor matrix $\Phi_i \in
+\mathbb R^{q\times r}$ and a target $y_i \in \mathbb R^q$ ($q = 1$ for scalar outputs) — on this one
+stack. Shapes are static: `capacity` slots with a validity mask.
+
+Recording (spec Ch.2 §4.3, Chowdhary & Johnson's singular-value-maximising rule):
+
+1. reject a candidate with $\lVert\Phi_c\rVert \le 10^{-9}$ (guard, spec §8 #30);
+2. novelty test (5.37): reject unless $\lVert\Phi_c - \Phi_{last}\rVert^2 / \lVert\Phi_c\rVert \ge \varepsilon$
+   ($\Phi_{last}$ = the last point stored; Frobenius norms);
+3. while not full, append;
+4. when full, try the candidate in place of each stored point and keep the replacement that
+   maximises $\sigma_{min}$; replace only if that beats the current $\sigma_{min}$ (so a
+   replacement never lowers $\sigma_{min}$).
+
+Here $\sigma_{min} = \sqrt{\lambda_{min}(\sum_i \Phi_i^T\Phi_i)}$ over the valid points (for $q = 1$
+the smallest singular value of $Z = [\Phi_1^T, \ldots, \Phi_m^T] \in \mathbb R^{r\times m}$, 0 until
+$r$ independent points are stored). Recording decisions are discrete, so they carry no gradient
+(`stop_gradient`); the stored values do.
+"""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float, Int
+
+_NORM_GUARD = 1e-9
+
+
+def _information(regressors, mask):
+    # H = Σ_i mask_i Φ_iᵀ Φ_i  (r × r)
+    weighted = regressors * mask[:, None, None].astype(regressors.dtype)
+    return jnp.einsum("mqr,mqs->rs", weighted, regressors)
+
+
+def _sigma_min(regressors, mask):
+    H = jax.lax.stop_gradient(_information(regressors, mask))
+    lam = jnp.linalg.eigvalsh(H)[0]
+    return jnp.sqrt(jnp.maximum(lam, 0.0))
+
+
+class HistoryStack(eqx.Module):
+    """Recorded data points of concurrent learning, with a validity mask.
+
+    Attributes:
+        regressors: $\\Phi_i$, shape `(capacity, q, r)`.
+        targets: $y_i$, shape `(capacity, q)`.
+        mask: Which slots hold a point.
+        last: The regressor of the last point stored (reference of the novelty test).
+        has_last: Whether anything was stored yet.
+    """
+
+    regressors: Float[Array, "m q r"]
+    targets: Float[Array, "m q"]
+    mask: Bool[Array, " m"]
+    last: Float[Array, "q r"]
+    has_last: Bool[Array, ""]
+
+    @classmethod
+    def empty(cls, capacity: int, regressor_shape: tuple[int, int], dtype=float) -> "HistoryStack":
+        """An empty stack of `capacity` slots for regressors of shape `(q, r)`.
+
+        Raises:
+            ValueError: For a non-positive capacity or a malformed regressor shape.
+        """
+        if not isinstance(capacity, int) or capacity < 1:
+            raise ValueError(f"HistoryStack.capacity must be an int >= 1, got {capacity!r}.")
+        if len(regressor_shape) != 2 or min(regressor_shape) < 1:
+            raise ValueError(f"HistoryStack regressor_shape must be (q, r) with q, r >= 1, got {regressor_shape!r}.")
+        q, r = regressor_shape
+        return cls(
+            regressors=jnp.zeros((capacity, q, r), dtype),
+            targets=jnp.zeros((capacity, q), dtype),
+            mask=jnp.zeros((capacity,), bool),
+            last=jnp.zeros((q, r), dtype),
+            has_last=jnp.asarray(False),
+        )
+
+    @property
+    def capacity(self) -> int:
+        """Number of slots."""
+        return self.mask.shape[0]
+
+    @property
+    def count(self) -> Int[Array, ""]:
+        """Number of stored points."""
+        return jnp.sum(self.mask.astype(jnp.int32))
+
+    def information(self) -> Float[Array, "r r"]:
+        """$H = \\sum_i \\Phi_i^T\\Phi_i$ over the stored points ($ZZ^T$ of Theorem 1)."""
+        return _information(self.regressors, self.mask)
+
+    def sigma_min(self) -> Float[Array, ""]:
+        """$\\sqrt{\\lambda_{min}(H)}$: 0 until the stored regressors span $\\mathbb R^r$."""
+        return _sigma_min(self.regressors, self.mask)
+
+    def rank(self, rtol: float = 1e-8) -> Int[Array, ""]:
+        """Numerical rank of $H$ (rank $Z$ of Theorem 1)."""
+        lam = jnp.linalg.eigvalsh(jax.lax.stop_gradient(self.information()))
+        return jnp.sum((lam > rtol * jnp.maximum(lam[-1], 1e-300)).astype(jnp.int32))
+
+    def residuals(self, parameters: Float[Array, " r"]) -> Float[Array, "m q"]:
+        """$\\Phi_i\\hat\\theta - y_i$ for every slot (zero in empty slots), with the *current* estimate."""
+        predicted = jnp.einsum("mqr,r->mq", self.regressors, parameters)
+        return jnp.where(self.mask[:, None], predicted - self.targets, 0.0)
+
+    def record(
+        self,
+        regressor: Float[Array, "q r"],
+        target: Float[Array, " q"],
+        threshold: Float[Array, ""],
+        enabled: Bool[Array, ""] = True,
+    ) -> tuple["HistoryStack", Bool[Array, ""]]:
+        """Offer a candidate point; returns the new stack and whether it was stored.
+
+        Args:
+            regressor: $\\Phi_c$, shape `(q, r)` (a vector `(r,)` is read as `(1, r)`).
+            target: $y_c$, shape `(q,)` (a scalar is read as `(1,)`).
+            threshold: $\\varepsilon$ of the novelty test.
+            enabled: If False the candidate is ignored (e.g. no smoothed target yet).
+        """
+        regressor = jnp.reshape(regressor, self.last.shape).astype(self.regressors.dtype)
+        target = jnp.reshape(target, (self.targets.shape[1],)).astype(self.targets.dtype)
+        reg_sg = jax.lax.stop_gradient(regressor)
+        norm = jnp.linalg.norm(reg_sg)
+        novelty = jnp.sum((reg_sg - jax.lax.stop_gradient(self.last)) ** 2) / jnp.maximum(norm, _NORM_GUARD)
+        candidate_ok = jnp.asarray(enabled) & (norm > _NORM_GUARD) & (~self.has_last | (novelty >= threshold))
+
+        full = jnp.all(self.mask)
+        first_free = jnp.argmin(self.mask)  # index of the first False slot (when not full)
+        # When full: σ_min with the candidate in slot j, for every j (vmapped trial replacements).
+        trial = jax.vmap(lambda j: _sigma_min(self.regressors.at[j].set(regressor), self.mask))(jnp.arange(self.capacity))
+        best = jnp.argmax(trial)
+        improves = trial[best] > self.sigma_min()
+        slot = jnp.where(full, best, first_free)
+        accepted = candidate_ok & (~full | improves)
+
+        def put(buffer, value):
+            return jnp.where(accepted, buffer.at[slot].set(value), buffer)
+
+        new = HistoryStack(
+            regressors=put(self.regressors, regressor),
+            targets=put(self.targets, target),
+            mask=put(self.mask, True),
+            last=jnp.where(accepted, regressor, self.last),
+            has_last=self.has_last | accepted,
+        )
+        return new, accepted

@@ -1,0 +1,64 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from qpclbf_jax.laws import HistoryStack
+
+
+@jax.jit
+def _record_all(stack, regressors, targets, threshold):
+    def body(s, item):
+        reg, tgt = item
+        s_new, accepted = s.record(reg, tgt, threshold)
+        return s_new, (accepted, s.sigma_min(), s_new.sigma_min(), jnp.all(s.mask))
+
+    return jax.lax.scan(body, stack, (regressors, targets))
+
+
+def test_fills_then_reaches_rank_r():
+    t = jnp.linspace(0, 3, 300)
+    regs = jnp.stack([jnp.sin(t), jnp.cos(2 * t)], -1)[:, None, :]
+    stack, (accepted, *_ ) = _record_all(HistoryStack.empty(5, (1, 2)), regs, jnp.zeros((300, 1)), 0.1)
+    assert int(stack.count) == 5
+    assert int(stack.rank()) == 2
+    assert float(stack.sigma_min()) > 0.1
+
+
+def test_novelty_test_rejects_repeats_and_zero():
+    stack = HistoryStack.empty(3, (1, 2))
+    stack, ok = stack.record(jnp.array([1.0, 0.0]), jnp.array([1.0]), 0.1)
+    assert bool(ok)
+    stack, ok = stack.record(jnp.array([1.01, 0.0]), jnp.array([1.0]), 0.1)
+    assert not bool(ok)  # too close to the last point stored
+    stack, ok = stack.record(jnp.zeros(2), jnp.array([1.0]), 0.1)
+    assert not bool(ok)  # ‖φ‖ <= 1e-9 guard
+    stack, ok = stack.record(jnp.array([0.0, 1.0]), jnp.array([2.0]), 0.1, enabled=False)
+    assert not bool(ok)
+    assert int(stack.count) == 1
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 10_000), st.integers(1, 3), st.integers(2, 4))
+def test_replacement_never_lowers_sigma_min(seed, q, r):
+    key = jax.random.PRNGKey(seed)
+    regs = jax.random.normal(key, (60, q, r))
+    stack, (accepted, before, after, was_full) = _record_all(HistoryStack.empty(5, (q, r)), regs, jnp.zeros((60, q)), 0.05)
+    before, after, was_full, accepted = map(np.asarray, (before, after, was_full, accepted))
+    assert np.all(after[was_full] >= before[was_full] - 1e-12)
+    assert np.all(after[was_full & accepted] > before[was_full & accepted])
+
+
+def test_residuals_use_current_estimate_and_mask():
+    stack = HistoryStack.empty(4, (1, 2))
+    stack, _ = stack.record(jnp.array([1.0, 2.0]), jnp.array([3.0]), 0.1)
+    res = stack.residuals(jnp.array([1.0, 1.0]))
+    np.testing.assert_allclose(np.asarray(res[:, 0]), [0.0, 0.0, 0.0, 0.0])
+    res = stack.residuals(jnp.array([2.0, 1.0]))
+    np.testing.assert_allclose(np.asarray(res[:, 0]), [1.0, 0.0, 0.0, 0.0])
+
+
+def test_bad_capacity():
+    with pytest.raises(ValueError, match="capacity"):
+        HistoryStack.empty(0, (1, 2))

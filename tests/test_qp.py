@@ -1,0 +1,562 @@
+"""Tests of the QP layer: exactness vs Clarabel, degenerate/infeasible cases, gradients, KKT."""
+
+import subprocess
+import sys
+import time
+
+import clarabel
+import equinox as eqx
+import hypothesis.extra.numpy as hnp
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.sparse as sp
+from hypothesis import HealthCheck, given, settings, strategies as st
+
+import qpclbf_jax.qp as qp
+
+# x64 comes from tests/conftest.py.
+
+SHAPES = [(1, 2), (2, 4), (3, 5), (4, 8)]
+
+
+@pytest.fixture(autouse=True)
+def _strict_promotion():
+    # The QP kernels must not rely on implicit dtype promotion or rank broadcasting (STYLE.md §8).
+    with jax.numpy_dtype_promotion("strict"), jax.numpy_rank_promotion("raise"):
+        yield
+
+
+# ---------------------------------------------------------------- problem generators & references
+
+
+def random_problems(rng, batch, n, k, *, cond=1e2, c_scale=3.0):
+    """Feasible random QPs: SPD H = R^T R/n + eps I, b = A z0 + s with s >= 0 (exponential)."""
+    R = rng.normal(size=(batch, n, n))
+    H = np.einsum("bji,bjk->bik", R, R) / n
+    H += np.eye(n) * (np.linalg.eigvalsh(H)[:, -1:, None] / cond + 1e-3)
+    c = rng.normal(size=(batch, n)) * c_scale
+    A = rng.normal(size=(batch, k, n))
+    z0 = rng.normal(size=(batch, n))
+    b = np.einsum("bkn,bn->bk", A, z0) + rng.exponential(size=(batch, k))
+    return H, c, A, b
+
+
+_CLARABEL = clarabel.DefaultSettings()
+_CLARABEL.verbose = False
+# 1e-12 sometimes ends in InsufficientProgress on these tiny problems; 1e-10 is the tightest
+# setting that always reports Solved. The active-set polish below then makes it exact.
+_CLARABEL.tol_gap_abs = _CLARABEL.tol_gap_rel = _CLARABEL.tol_feas = 1e-10
+
+
+def clarabel_qp(H, c, A, b):
+    """Clarabel, then a numpy KKT solve on its active set (kept only when it verifies)."""
+    n, k = H.shape[0], A.shape[0]
+    solver = clarabel.DefaultSolver(
+        sp.csc_matrix(np.triu(H)), c, sp.csc_matrix(A), b, [clarabel.NonnegativeConeT(k)], _CLARABEL
+    )
+    res = solver.solve()
+    x, lam = np.array(res.x), np.array(res.z)
+    act = lam > 1e-7 * (1 + lam.max())
+    K = np.block([[H, A[act].T], [A[act], np.zeros((act.sum(), act.sum()))]])
+    try:
+        sol = np.linalg.solve(K, np.concatenate([-c, b[act]]))
+    except np.linalg.LinAlgError:
+        return x, False
+    z, lam_act = sol[:n], sol[n:]
+    ok = (A @ z - b).max(initial=0) <= 1e-9 * (1 + np.abs(b).max()) and lam_act.min(initial=0) >= -1e-9
+    return (z, True) if ok else (x, False)
+
+
+def clarabel_elastic(H, c, A, b, w):
+    """Reference of the documented relaxation: min ½zᵀHz + cᵀz + ½w‖s‖² s.t. Az - s ≤ b."""
+    n, k = H.shape[0], A.shape[0]
+    P = np.block([[H, np.zeros((n, k))], [np.zeros((k, n)), w * np.eye(k)]])
+    G = np.hstack([A, -np.eye(k)])
+    solver = clarabel.DefaultSolver(
+        sp.csc_matrix(np.triu(P)),
+        np.concatenate([c, np.zeros(k)]),
+        sp.csc_matrix(G),
+        b,
+        [clarabel.NonnegativeConeT(k)],
+        _CLARABEL,
+    )
+    return np.array(solver.solve().x)[:n]
+
+
+# Jitted once at module level: every test that reuses a shape reuses the compilation.
+@jax.jit
+def solve_batch(H, c, A, b):
+    return jax.vmap(lambda *p: qp.ActiveSetQP().solve(*p))(H, c, A, b)
+
+
+@jax.jit
+def solve_batch_masked(H, c, A, b, mask):
+    return jax.vmap(lambda *p: qp.ActiveSetQP().solve(*p))(H, c, A, b, mask)
+
+
+@jax.jit
+def solve_batch_pg(H, c, A, b):
+    return jax.vmap(lambda *p: qp.ProjectedGradientQP().solve(*p))(H, c, A, b)
+
+
+solve_one = eqx.filter_jit(qp.solve_qp)
+
+
+def _status(sol):
+    return np.asarray(sol.status._value)
+
+
+SOLVED = int(qp.QPStatus.solved._value)
+RELAXED = int(qp.QPStatus.relaxed._value)
+MAX_ITER = int(qp.QPStatus.max_iter._value)
+
+
+def _check_vs_clarabel(n, k, batch, seed):
+    rng = np.random.default_rng(seed)
+    H, c, A, b = random_problems(rng, batch, n, k)
+    t0 = time.perf_counter()
+    sol = jax.block_until_ready(solve_batch(H, c, A, b))
+    t_ours = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    refs = [clarabel_qp(H[i], c[i], A[i], b[i]) for i in range(batch)]
+    t_ref = time.perf_counter() - t0
+    z_ref = np.stack([r[0] for r in refs])
+    polished = np.array([r[1] for r in refs])
+    err = np.abs(np.asarray(sol.z) - z_ref).max(axis=1)
+    print(f"{n}x{k}: {batch} QPs, ours {t_ours:.2f} s (incl. compile), Clarabel loop {t_ref:.2f} s")
+    assert (_status(sol) == SOLVED).all()
+    assert polished.mean() > 0.995
+    assert err[polished].max() <= 1e-8
+    # Where the polish did not verify, raw Clarabel (tol 1e-10) is itself only ~1e-7 accurate.
+    assert err.max(initial=0) <= 1e-5
+    assert (np.asarray(sol.violation) == 0).all()
+
+
+# ------------------------------------------------------------------------------------ exactness
+
+
+@pytest.mark.parametrize("n,k", SHAPES)
+def test_matches_clarabel(n, k):
+    _check_vs_clarabel(n, k, 1000, seed=n * 100 + k)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("n,k", SHAPES)
+def test_matches_clarabel_10k(n, k):
+    _check_vs_clarabel(n, k, 10_000, seed=7 + n * 100 + k)
+
+
+def test_enumerate_method_agrees_with_dual():
+    rng = np.random.default_rng(3)
+    H, c, A, b = random_problems(rng, 300, 3, 5)
+    enum = jax.jit(jax.vmap(lambda *p: qp.ActiveSetQP(method="enumerate").solve(*p)))(H, c, A, b)
+    dual = solve_batch(H, c, A, b)
+    assert (_status(enum) == SOLVED).all()
+    np.testing.assert_allclose(enum.z, dual.z, atol=1e-10)
+    np.testing.assert_allclose(enum.multipliers, dual.multipliers, atol=1e-8)
+
+
+def test_projected_gradient_vs_active_set():
+    rng = np.random.default_rng(4)
+    H, c, A, b = random_problems(rng, 1000, 4, 8)
+    pg = solve_batch_pg(H, c, A, b)
+    ex = solve_batch(H, c, A, b)
+    st_pg = _status(pg)
+    solved = st_pg == SOLVED
+    assert solved.mean() > 0.97
+    assert not (st_pg == RELAXED).any()  # every problem is feasible
+    np.testing.assert_allclose(np.asarray(pg.z)[solved], np.asarray(ex.z)[solved], atol=1e-10)
+    assert np.isfinite(np.asarray(pg.z)).all()
+
+
+def test_projected_gradient_infeasible_relaxes():
+    solver = qp.ProjectedGradientQP()
+    H, c = np.eye(2), np.array([0.5, -0.2])
+    A = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0]])
+    b = np.array([-1.0, -1.0, 2.0])  # x <= -1 and x >= 1
+    sol = eqx.filter_jit(solver.solve)(H, c, A, b)
+    ref = eqx.filter_jit(qp.ActiveSetQP().solve)(H, c, A, b)
+    assert int(sol.status._value) == RELAXED
+    np.testing.assert_allclose(sol.z, ref.z, atol=1e-10)
+
+
+# -------------------------------------------------------------------------- degenerate problems
+
+
+def _degenerate_cases():
+    """(name, H, c, A, b, mask, expected z) with expected z by hand or from an equivalent QP."""
+    H = np.array([[2.0, 0.3], [0.3, 1.0]])
+    c = np.array([-4.0, -3.0])
+    base_A = np.array([[1.0, 1.0], [1.0, -1.0]])
+    base_b = np.array([1.0, 0.5])
+    z_base = clarabel_qp(H, c, base_A, base_b)[0]
+    cases = [
+        ("zero row", np.vstack([base_A, [0.0, 0.0]]), np.append(base_b, 0.0), None, z_base),
+        ("zero row b>0", np.vstack([base_A, [0.0, 0.0]]), np.append(base_b, 3.0), None, z_base),
+        ("duplicate rows", np.vstack([base_A, base_A[:1]]), np.append(base_b, base_b[0]), None, z_base),
+        ("parallel rows", np.vstack([base_A, 3 * base_A[:1]]), np.append(base_b, 3 * base_b[0]), None, z_base),
+        ("parallel looser", np.vstack([base_A, 2 * base_A[:1]]), np.append(base_b, 5.0), None, z_base),
+        ("all masked", base_A, base_b, np.array([False, False]), np.linalg.solve(H, -c)),
+        ("masked NaN row", np.vstack([base_A, [np.nan, 1.0]]), np.append(base_b, np.nan),
+         np.array([True, True, False]), z_base),
+        ("b=+inf row", np.vstack([base_A, [5.0, 1.0]]), np.append(base_b, np.inf), None, z_base),
+        ("three rows through optimum", np.vstack([base_A, [2.0, 0.0]]), np.append(base_b, 2 * z_base[0]),
+         None, z_base),
+    ]
+    return [(name, H, c, A, b, m, z) for name, A, b, m, z in cases]
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_degenerate_cases(dtype):
+    atol = 1e-10 if dtype == np.float64 else 1e-4
+    for name, H, c, A, b, mask, z_expected in _degenerate_cases():
+        args = [jnp.asarray(x, dtype) for x in (H, c, A, b)]
+        sol = solve_one(*args, None if mask is None else jnp.asarray(mask))
+        assert sol.z.dtype == dtype, name
+        assert int(sol.status._value) == SOLVED, name
+        assert np.isfinite(np.asarray(sol.z)).all() and np.isfinite(np.asarray(sol.multipliers)).all(), name
+        np.testing.assert_allclose(sol.z, z_expected, atol=atol, err_msg=name)
+        lam = np.asarray(sol.multipliers, np.float64)
+        A64 = np.where(np.isfinite(A), A, 0.0)
+        if mask is not None:
+            assert (lam[~mask] == 0).all(), name
+        stationarity = H @ np.asarray(sol.z, np.float64) + c + A64.T @ lam
+        assert np.abs(stationarity).max() <= (1e-8 if dtype == np.float64 else 1e-3), name
+
+
+def _infeasible_cases():
+    H = np.array([[2.0, 0.3], [0.3, 1.0]])
+    c = np.array([-4.0, -3.0])
+    return [
+        ("opposite half-planes", H, c, np.array([[1.0, 0.0], [-1.0, 0.0]]), np.array([-1.0, -1.0])),
+        ("zero row b<0", H, c, np.array([[1.0, 1.0], [0.0, 0.0]]), np.array([1.0, -0.5])),
+        ("triangle", H, c, np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, -1.0]]), np.array([-1.0, -1.0, -1.0])),
+        ("far apart", H, c, np.array([[1.0, 2.0], [-1.0, -2.0], [1.0, -1.0]]), np.array([-50.0, -50.0, 1.0])),
+    ]
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_infeasible_relaxed(dtype):
+    w = 1e4
+    for name, H, c, A, b in _infeasible_cases():
+        args = [jnp.asarray(x, dtype) for x in (H, c, A, b)]
+        sol = solve_one(*args)
+        assert int(sol.status._value) == RELAXED, name
+        assert sol.z.dtype == dtype
+        for leaf in (sol.z, sol.multipliers, sol.violation):
+            assert np.isfinite(np.asarray(leaf)).all(), name
+        assert float(sol.violation) > 0
+        ref = clarabel_elastic(H, c, A, b, w)
+        rtol = 1e-7 if dtype == np.float64 else 1e-2
+        np.testing.assert_allclose(sol.z, ref, rtol=rtol, atol=rtol, err_msg=name)
+        s = np.maximum(A @ np.asarray(sol.z, np.float64) - b, 0)
+        np.testing.assert_allclose(sol.multipliers, w * s, rtol=max(rtol, 1e-6), atol=rtol * w)
+        np.testing.assert_allclose(sol.violation, s.max(), rtol=max(rtol, 1e-6))
+
+
+def test_infeasible_batch_mixed_with_feasible():
+    # Under vmap the relaxation loop runs only for the infeasible elements' sake; feasible ones
+    # must come out unchanged (exact) and the infeasible one relaxed.
+    rng = np.random.default_rng(5)
+    H, c, A, b = random_problems(rng, 16, 2, 3)
+    ref = solve_batch(H, c, A, b)
+    A[3] = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0]])
+    b[3] = np.array([-1.0, -1.0, 0.0])
+    sol = solve_batch(H, c, A, b)
+    st_ = _status(sol)
+    assert st_[3] == RELAXED and (np.delete(st_, 3) == SOLVED).all()
+    np.testing.assert_allclose(np.delete(np.asarray(sol.z), 3, 0), np.delete(np.asarray(ref.z), 3, 0), atol=1e-14)
+
+
+def test_float32_random_matches_float64():
+    rng = np.random.default_rng(6)
+    H, c, A, b = random_problems(rng, 500, 4, 8, cond=20.0)
+    sol32 = solve_batch(*(x.astype(np.float32) for x in (H, c, A, b)))
+    sol64 = solve_batch(H, c, A, b)
+    assert sol32.z.dtype == jnp.float32 and sol32.multipliers.dtype == jnp.float32
+    assert np.isfinite(np.asarray(sol32.z)).all()
+    ok = _status(sol32) == SOLVED
+    assert ok.mean() > 0.99
+    scale = 1 + np.abs(np.asarray(sol64.z)).max(axis=1)
+    assert (np.abs(np.asarray(sol32.z) - np.asarray(sol64.z)).max(axis=1) / scale)[ok].max() < 1e-3
+
+
+# ------------------------------------------------------------------------------------ masking
+
+
+def test_mask_equals_deleting_rows():
+    rng = np.random.default_rng(8)
+    H, c, A, b = random_problems(rng, 200, 3, 5)
+    mask = rng.random((200, 5)) < 0.6
+    sol = solve_batch_masked(H, c, A, b, mask)
+    # Masked rows replaced by a row that can never bind: same solution expected.
+    A2 = np.where(mask[..., None], A, 0.0)
+    b2 = np.where(mask, b, 1.0)
+    ref = solve_batch(H, c, A2, b2)
+    np.testing.assert_allclose(sol.z, ref.z, atol=1e-12)
+    assert (np.asarray(sol.multipliers)[~mask] == 0).all()
+
+
+# ----------------------------------------------------------------------------- closed form
+
+
+def _random_scalar_problems(rng, batch):
+    psi0 = rng.normal(size=batch) * 2
+    psi1 = rng.normal(size=batch) * 2
+    psi1[::7] = 0.0  # the psi1 = 0 branch
+    l = np.exp(rng.normal(size=batch))
+    lo = -np.abs(rng.normal(size=batch)) * 2
+    up = np.abs(rng.normal(size=batch)) * 2
+    lo[::5] = rng.normal(size=batch)[::5] * 0.1  # often binding
+    up[::5] = lo[::5] + np.abs(rng.normal(size=batch)[::5]) * 0.1
+    return psi0, psi1, l, lo, up
+
+
+def test_closed_form_matches_active_set():
+    rng = np.random.default_rng(9)
+    psi0, psi1, l, lo, up = _random_scalar_problems(rng, 2000)
+    cf = jax.jit(jax.vmap(qp.solve_scalar_slack_qp))(psi0, psi1, l, lo, up)
+    H, c, A, b = jax.vmap(qp.scalar_slack_standard_form)(psi0, psi1, l, lo, up)
+    ex = solve_batch(H, c, A, b)
+    assert (_status(cf) == SOLVED).all() and (_status(ex) == SOLVED).all()
+    np.testing.assert_allclose(cf.z, ex.z, atol=1e-10)
+    np.testing.assert_allclose(cf.multipliers, ex.multipliers, atol=1e-10)
+
+
+def test_closed_form_special_values():
+    sol = qp.solve_scalar_slack_qp(1.0, 0.0, 10.0, -1.0, 1.0)  # psi1 = 0: v = 0, rho = psi0
+    np.testing.assert_allclose(sol.z, [0.0, 1.0])
+    np.testing.assert_allclose(sol.multipliers, [20.0, 0.0, 0.0])
+    sol = qp.solve_scalar_slack_qp(-1.0, 3.0, 10.0, -1.0, 1.0)  # CLF inactive
+    np.testing.assert_allclose(sol.z, [0.0, 0.0])
+    sol = qp.solve_scalar_slack_qp(1.0, 1.0, 1.0, -jnp.inf, jnp.inf)  # unbounded interval
+    np.testing.assert_allclose(sol.z, [-0.5, 0.5])
+    sol32 = qp.solve_scalar_slack_qp(*(np.float32(x) for x in (1.0, 1e-13, 1.0, -1.0, 1.0)))
+    assert sol32.z.dtype == jnp.float32 and np.isfinite(np.asarray(sol32.z)).all()
+
+
+def test_intersect_intervals_rule():
+    lo, up, relaxed = qp.intersect_intervals(-1.0, 1.0, 0.5, 3.0)
+    assert (float(lo), float(up), bool(relaxed)) == (0.5, 1.0, False)
+    lo, up, relaxed = qp.intersect_intervals(-1.0, 1.0, 2.0, 3.0)  # soft above hard: upper end
+    assert (float(lo), float(up), bool(relaxed)) == (1.0, 1.0, True)
+    lo, up, relaxed = qp.intersect_intervals(-1.0, 1.0, -5.0, -2.0)  # soft below: lower end
+    assert (float(lo), float(up), bool(relaxed)) == (-1.0, -1.0, True)
+    lo, up, relaxed = qp.intersect_intervals(-1.0, 1.0, 0.6, 0.2)  # soft rows contradict
+    assert bool(relaxed) and float(lo) == float(up) == pytest.approx(0.4)
+    lo, up = qp.intersect_bounds(jnp.array([-1.0, 0.2, 9.0]), jnp.array([3.0, 1.0]), jnp.array([True, True, False]))
+    assert (float(lo), float(up)) == (0.2, 1.0)
+
+
+def test_closed_form_relaxed_reports_soft_violation():
+    sol = qp.solve_scalar_slack_qp(1.0, 2.0, 5.0, 2.0, 3.0, hard_lower=-1.0, hard_upper=1.0)
+    assert int(sol.status._value) == RELAXED
+    assert float(sol.z[0]) == 1.0
+    assert float(sol.violation) == pytest.approx(1.0)
+    for leaf in jax.tree.leaves(sol):
+        assert np.isfinite(np.asarray(leaf)).all()
+
+
+# ------------------------------------------------------------------------------------ gradients
+
+
+def _fd_grad(f, x, eps=1e-6):
+    x = np.asarray(x, np.float64)
+    g = np.zeros_like(x)
+    for i in np.ndindex(x.shape):
+        e = np.zeros_like(x)
+        e[i] = eps
+        g[i] = (f(x + e) - f(x - e)) / (2 * eps)
+    return g
+
+
+def _objective_of_solution(sol, weights_z, weights_lam):
+    return jnp.dot(weights_z, sol.z) + 0.5 * jnp.dot(weights_lam, sol.multipliers**2)
+
+
+@pytest.mark.parametrize("relaxed", [False, True])
+def test_gradients_match_finite_differences(relaxed):
+    rng = np.random.default_rng(10)
+    n, k = 3, 5
+    if relaxed:
+        H = np.array([[2.0, 0.3, 0.0], [0.3, 1.0, 0.1], [0.0, 0.1, 1.5]])
+        c = np.array([-1.0, 0.5, 0.2])
+        A = np.vstack([[1.0, 0.2, 0.0], [-1.0, 0.1, 0.3], rng.normal(size=(3, n))])
+        b = np.array([-1.0, -1.0, 5.0, 5.0, 5.0])
+    else:
+        # A non-degenerate point: some rows active with multipliers well away from 0.
+        for _ in range(100):
+            H, c, A, b = (x[0] for x in random_problems(rng, 1, n, k))
+            s = solve_one(H, c, A, b)
+            lam, res = np.asarray(s.multipliers), np.asarray(A @ s.z - b)
+            active = lam > 1e-3
+            if 1 <= active.sum() <= 2 and (res[~active] < -1e-3).all() and (lam[active] > 1e-2).all():
+                break
+    wz, wl = rng.normal(size=n), rng.normal(size=k)
+    w = 30.0 if relaxed else 1e4
+    solver = qp.ActiveSetQP(relax_weight=w)
+
+    def f(H, c, A, b):
+        return _objective_of_solution(solver.solve(H, c, A, b), wz, wl)
+
+    sol = solver.solve(H, c, A, b)
+    assert int(sol.status._value) == (RELAXED if relaxed else SOLVED)
+    grads = jax.grad(f, argnums=(0, 1, 2, 3))(H, c, A, b)
+    args = [H, c, A, b]
+    for i, g in enumerate(grads):
+        def fi(x, i=i):
+            a = list(args)
+            a[i] = x
+            return float(f(*a))
+
+        g_fd = _fd_grad(fi, args[i])
+        if i == 0:  # only the symmetric part of H matters: compare symmetrised gradients
+            g, g_fd = 0.5 * (g + g.T), 0.5 * (g_fd + g_fd.T)
+        np.testing.assert_allclose(g, g_fd, rtol=1e-5, atol=1e-7)
+    # forward mode agrees with reverse mode
+    tangents = [rng.normal(size=np.shape(x)) for x in args]
+    _, jvp = jax.jvp(f, tuple(args), tuple(tangents))
+    np.testing.assert_allclose(jvp, sum(np.sum(g * t) for g, t in zip(grads, tangents)), rtol=1e-9)
+    if relaxed:  # the relaxation weight is a traced, differentiable leaf
+        g_w = jax.grad(lambda s: _objective_of_solution(s.solve(H, c, A, b), wz, wl))(solver).relax_weight
+        g_w_fd = _fd_grad(
+            lambda x: float(_objective_of_solution(qp.ActiveSetQP(relax_weight=x).solve(H, c, A, b), wz, wl)),
+            np.array(w),
+            eps=1e-4,
+        )
+        np.testing.assert_allclose(g_w, g_w_fd, rtol=1e-5)
+
+
+def test_gradients_finite_under_vmap_and_degeneracy():
+    rng = np.random.default_rng(11)
+    H, c, A, b = random_problems(rng, 64, 3, 5)
+    A[:, 4] = 0.0  # zero rows everywhere: singular subsets must not poison the gradient
+    b[:, 4] = 1.0
+    A[:, 3] = A[:, 2]  # duplicates
+    b[:, 3] = b[:, 2]
+
+    def loss(H, c, A, b):
+        sol = jax.vmap(lambda *p: qp.ActiveSetQP().solve(*p))(H, c, A, b)
+        return jnp.sum(sol.z**2)
+
+    grads = jax.jit(jax.grad(loss, argnums=(0, 1, 2, 3)))(H, c, A, b)
+    for g in grads:
+        assert np.isfinite(np.asarray(g)).all()
+
+
+def test_closed_form_gradients():
+    args = (0.8, -1.3, 2.0, -0.1, 0.3)  # non-degenerate, v clipped at the lower bound
+    args2 = (0.8, -1.3, 2.0, -1.0, 1.5)  # interior
+    for a in (args, args2):
+        def f(*x):
+            s = qp.solve_scalar_slack_qp(*x)
+            return s.z[0] + 0.7 * s.z[1] + 0.1 * jnp.sum(s.multipliers)
+
+        g = jax.grad(f, argnums=(0, 1, 2, 3, 4))(*a)
+        for i in range(5):
+            def fi(x, i=i):
+                aa = list(a)
+                aa[i] = float(x)
+                return float(f(*aa))
+
+            np.testing.assert_allclose(g[i], _fd_grad(fi, np.array(a[i])), rtol=1e-5, atol=1e-8)
+
+
+# ------------------------------------------------------------------------- property-based (KKT)
+
+
+@jax.jit
+def _solve_35(H, c, A, b, mask):
+    return qp.ActiveSetQP().solve(H, c, A, b, mask)
+
+
+_floats = st.floats(-3.0, 3.0, allow_nan=False, allow_infinity=False)
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(
+    R=hnp.arrays(np.float64, (3, 3), elements=_floats),
+    c=hnp.arrays(np.float64, (3,), elements=_floats),
+    A=hnp.arrays(np.float64, (5, 3), elements=_floats),
+    z0=hnp.arrays(np.float64, (3,), elements=_floats),
+    s=hnp.arrays(np.float64, (5,), elements=st.floats(0.0, 3.0)),
+    mask=hnp.arrays(np.bool_, (5,)),
+)
+def test_kkt_conditions_hold(R, c, A, z0, s, mask):
+    H = R.T @ R + 0.1 * np.eye(3)
+    b = A @ z0 + s
+    sol = _solve_35(H, c, A, b, mask)
+    z, lam = np.asarray(sol.z), np.asarray(sol.multipliers)
+    assert int(sol.status._value) == SOLVED
+    scale = 1 + np.abs(c).max() + np.abs(b).max() + np.abs(A).max() * np.abs(z).max()
+    tol = 1e-8 * scale * (1 + np.abs(lam).max())
+    res = np.where(mask, A @ z - b, 0.0)
+    assert np.abs(H @ z + c + A.T @ lam).max() <= tol  # stationarity
+    assert res.max() <= tol  # primal feasibility
+    assert lam.min() >= 0 and (lam[~mask] == 0).all()  # dual feasibility
+    assert np.abs(lam * res).max() <= tol * (1 + np.abs(lam).max())  # complementary slackness
+
+
+# ----------------------------------------------------------------------- compilation & errors
+
+
+def test_no_recompilation_when_values_change():
+    @eqx.filter_jit
+    @eqx.debug.assert_max_traces(max_traces=1)
+    def run(solver, H, c, A, b, mask):
+        return solver.solve(H, c, A, b, mask)
+
+    rng = np.random.default_rng(12)
+    for i in range(3):
+        H, c, A, b = (jnp.asarray(x[0]) for x in random_problems(rng, 1, 2, 3))
+        mask = jnp.asarray(rng.random(3) < 0.7)
+        run(qp.ActiveSetQP(relax_weight=10.0**i), H, c, A, b, mask)
+
+
+@pytest.mark.parametrize(
+    "args,match",
+    [
+        ((np.eye(2)[0], np.zeros(2), np.zeros((1, 2)), np.zeros(1)), r"`H` must be a square matrix"),
+        ((np.zeros((2, 3)), np.zeros(2), np.zeros((1, 2)), np.zeros(1)), r"`H` must be a square matrix"),
+        ((np.eye(2), np.zeros(3), np.zeros((1, 2)), np.zeros(1)), r"`c` must have shape \(2,\)"),
+        ((np.eye(2), np.zeros(2), np.zeros((1, 3)), np.zeros(1)), r"`A` must have shape \(k, 2\)"),
+        ((np.eye(2), np.zeros(2), np.zeros(2), np.zeros(1)), r"`A` must have shape \(k, 2\)"),
+        ((np.eye(2), np.zeros(2), np.zeros((1, 2)), np.zeros(2)), r"`b` must have shape \(1,\)"),
+    ],
+)
+def test_shape_errors(args, match):
+    with pytest.raises(ValueError, match=match):
+        qp.solve_qp(*args)
+    with pytest.raises(ValueError, match=match):
+        qp.ProjectedGradientQP().solve(*args)
+
+
+def test_mask_shape_error():
+    with pytest.raises(ValueError, match=r"`row_mask` must have shape \(1,\)"):
+        qp.solve_qp(np.eye(2), np.zeros(2), np.zeros((1, 2)), np.zeros(1), np.ones(3, bool))
+    with pytest.raises(ValueError, match="method"):
+        qp.ActiveSetQP(method="simplex")
+
+
+def test_no_rows():
+    sol = qp.solve_qp(np.eye(2) * 2, np.array([2.0, -4.0]), np.zeros((0, 2)), np.zeros(0))
+    np.testing.assert_allclose(sol.z, [-1.0, 2.0])
+    assert sol.multipliers.shape == (0,)
+
+
+def test_exports_have_docstrings():
+    for name in qp.__all__:
+        obj = getattr(qp, name)
+        assert obj.__doc__, name
+
+
+def test_import_does_not_change_jax_config():
+    code = (
+        "import jax; before = (jax.config.jax_enable_x64, jax.config.jax_numpy_dtype_promotion);"
+        "import qpclbf_jax.qp;"
+        "after = (jax.config.jax_enable_x64, jax.config.jax_numpy_dtype_promotion);"
+        "assert before == after, (before, after)"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True)
