@@ -1,5 +1,6 @@
 """Tests of the QP layer: exactness vs Clarabel, degenerate/infeasible cases, gradients, KKT."""
 
+import itertools
 import subprocess
 import sys
 import time
@@ -69,31 +70,37 @@ def clarabel_qp(H, c, A, b):
     return (z, True) if ok else (x, False)
 
 
-def clarabel_elastic(H, c, A, b, w):
-    """Reference of the documented relaxation: min ½zᵀHz + cᵀz + ½w‖s‖² s.t. Az - s ≤ b."""
-    n, k = H.shape[0], A.shape[0]
-    P = np.block([[H, np.zeros((n, k))], [np.zeros((k, n)), w * np.eye(k)]])
-    G = np.hstack([A, -np.eye(k)])
-    solver = clarabel.DefaultSolver(
-        sp.csc_matrix(np.triu(P)),
-        np.concatenate([c, np.zeros(k)]),
-        sp.csc_matrix(G),
-        b,
-        [clarabel.NonnegativeConeT(k)],
-        _CLARABEL,
-    )
-    return np.array(solver.solve().x)[:n]
+def elastic_reference(H, c, A, b, w):
+    """Exact reference of the documented relaxation min ½zᵀHz + cᵀz + ½w‖s‖² s.t. Az - s ≤ b.
+
+    By enumeration of the violated set S (k ≤ 3 here): z solves (H + w A_SᵀA_S) z = -c + w A_Sᵀ b_S
+    and S must be exactly the rows with Az - b > 0. (Clarabel is only ~1e-5 accurate on these
+    problems, whose multipliers w·s reach 5e5.)
+    """
+    k = A.shape[0]
+    for S in itertools.product([False, True], repeat=k):
+        S = np.array(S)
+        z = np.linalg.solve(H + w * A[S].T @ A[S], -c + w * A[S].T @ b[S])
+        res = A @ z - b
+        if (res[S] >= -1e-12).all() and (res[~S] <= 1e-12).all():
+            return z
+    raise AssertionError("no consistent violated set")
 
 
-# Jitted once at module level: every test that reuses a shape reuses the compilation.
+# Jitted once at module level: every test that reuses a (batch, shape, dtype) reuses the compilation,
+# so batch tests all use BATCH problems and always pass a mask.
+BATCH = 1000
+
+
 @jax.jit
-def solve_batch(H, c, A, b):
-    return jax.vmap(lambda *p: qp.ActiveSetQP().solve(*p))(H, c, A, b)
-
-
-@jax.jit
-def solve_batch_masked(H, c, A, b, mask):
+def _solve_batch(H, c, A, b, mask):
     return jax.vmap(lambda *p: qp.ActiveSetQP().solve(*p))(H, c, A, b, mask)
+
+
+def solve_batch(H, c, A, b, mask=None):
+    if mask is None:
+        mask = np.ones(np.shape(b), bool)
+    return _solve_batch(H, c, A, b, mask)
 
 
 @jax.jit
@@ -139,7 +146,7 @@ def _check_vs_clarabel(n, k, batch, seed):
 
 @pytest.mark.parametrize("n,k", SHAPES)
 def test_matches_clarabel(n, k):
-    _check_vs_clarabel(n, k, 1000, seed=n * 100 + k)
+    _check_vs_clarabel(n, k, BATCH, seed=n * 100 + k)
 
 
 @pytest.mark.slow
@@ -150,7 +157,7 @@ def test_matches_clarabel_10k(n, k):
 
 def test_enumerate_method_agrees_with_dual():
     rng = np.random.default_rng(3)
-    H, c, A, b = random_problems(rng, 300, 3, 5)
+    H, c, A, b = random_problems(rng, BATCH, 3, 5)
     enum = jax.jit(jax.vmap(lambda *p: qp.ActiveSetQP(method="enumerate").solve(*p)))(H, c, A, b)
     dual = solve_batch(H, c, A, b)
     assert (_status(enum) == SOLVED).all()
@@ -160,7 +167,7 @@ def test_enumerate_method_agrees_with_dual():
 
 def test_projected_gradient_vs_active_set():
     rng = np.random.default_rng(4)
-    H, c, A, b = random_problems(rng, 1000, 4, 8)
+    H, c, A, b = random_problems(rng, BATCH, 4, 8)
     pg = solve_batch_pg(H, c, A, b)
     ex = solve_batch(H, c, A, b)
     st_pg = _status(pg)
@@ -183,6 +190,15 @@ def test_projected_gradient_infeasible_relaxes():
 
 
 # -------------------------------------------------------------------------- degenerate problems
+
+
+def _pad3(A, b, mask):
+    """Pad to 3 rows with masked dummy rows, so all small cases share one compilation."""
+    k = A.shape[0]
+    mask = np.ones(k, bool) if mask is None else mask
+    pad = 3 - k
+    return (np.vstack([A, np.zeros((pad, A.shape[1]))]), np.append(b, np.zeros(pad)),
+            np.append(mask, np.zeros(pad, bool)))
 
 
 def _degenerate_cases():
@@ -212,16 +228,16 @@ def _degenerate_cases():
 def test_degenerate_cases(dtype):
     atol = 1e-10 if dtype == np.float64 else 1e-4
     for name, H, c, A, b, mask, z_expected in _degenerate_cases():
+        A, b, mask = _pad3(A, b, mask)
         args = [jnp.asarray(x, dtype) for x in (H, c, A, b)]
-        sol = solve_one(*args, None if mask is None else jnp.asarray(mask))
+        sol = solve_one(*args, jnp.asarray(mask))
         assert sol.z.dtype == dtype, name
         assert int(sol.status._value) == SOLVED, name
         assert np.isfinite(np.asarray(sol.z)).all() and np.isfinite(np.asarray(sol.multipliers)).all(), name
         np.testing.assert_allclose(sol.z, z_expected, atol=atol, err_msg=name)
         lam = np.asarray(sol.multipliers, np.float64)
         A64 = np.where(np.isfinite(A), A, 0.0)
-        if mask is not None:
-            assert (lam[~mask] == 0).all(), name
+        assert (lam[~mask] == 0).all(), name
         stationarity = H @ np.asarray(sol.z, np.float64) + c + A64.T @ lam
         assert np.abs(stationarity).max() <= (1e-8 if dtype == np.float64 else 1e-3), name
 
@@ -241,18 +257,19 @@ def _infeasible_cases():
 def test_infeasible_relaxed(dtype):
     w = 1e4
     for name, H, c, A, b in _infeasible_cases():
-        args = [jnp.asarray(x, dtype) for x in (H, c, A, b)]
-        sol = solve_one(*args)
+        A_p, b_p, mask = _pad3(A, b, None)
+        args = [jnp.asarray(x, dtype) for x in (H, c, A_p, b_p)]
+        sol = solve_one(*args, jnp.asarray(mask))
         assert int(sol.status._value) == RELAXED, name
         assert sol.z.dtype == dtype
         for leaf in (sol.z, sol.multipliers, sol.violation):
             assert np.isfinite(np.asarray(leaf)).all(), name
         assert float(sol.violation) > 0
-        ref = clarabel_elastic(H, c, A, b, w)
+        ref = elastic_reference(H, c, A, b, w)
         rtol = 1e-7 if dtype == np.float64 else 1e-2
         np.testing.assert_allclose(sol.z, ref, rtol=rtol, atol=rtol, err_msg=name)
         s = np.maximum(A @ np.asarray(sol.z, np.float64) - b, 0)
-        np.testing.assert_allclose(sol.multipliers, w * s, rtol=max(rtol, 1e-6), atol=rtol * w)
+        np.testing.assert_allclose(np.asarray(sol.multipliers)[: len(b)], w * s, rtol=max(rtol, 1e-6), atol=rtol * w)
         np.testing.assert_allclose(sol.violation, s.max(), rtol=max(rtol, 1e-6))
 
 
@@ -260,7 +277,7 @@ def test_infeasible_batch_mixed_with_feasible():
     # Under vmap the relaxation loop runs only for the infeasible elements' sake; feasible ones
     # must come out unchanged (exact) and the infeasible one relaxed.
     rng = np.random.default_rng(5)
-    H, c, A, b = random_problems(rng, 16, 2, 3)
+    H, c, A, b = random_problems(rng, BATCH, 2, 3)
     ref = solve_batch(H, c, A, b)
     A[3] = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0]])
     b[3] = np.array([-1.0, -1.0, 0.0])
@@ -272,7 +289,7 @@ def test_infeasible_batch_mixed_with_feasible():
 
 def test_float32_random_matches_float64():
     rng = np.random.default_rng(6)
-    H, c, A, b = random_problems(rng, 500, 4, 8, cond=20.0)
+    H, c, A, b = random_problems(rng, BATCH, 4, 8, cond=20.0)
     sol32 = solve_batch(*(x.astype(np.float32) for x in (H, c, A, b)))
     sol64 = solve_batch(H, c, A, b)
     assert sol32.z.dtype == jnp.float32 and sol32.multipliers.dtype == jnp.float32
@@ -288,9 +305,9 @@ def test_float32_random_matches_float64():
 
 def test_mask_equals_deleting_rows():
     rng = np.random.default_rng(8)
-    H, c, A, b = random_problems(rng, 200, 3, 5)
-    mask = rng.random((200, 5)) < 0.6
-    sol = solve_batch_masked(H, c, A, b, mask)
+    H, c, A, b = random_problems(rng, BATCH, 3, 5)
+    mask = rng.random((BATCH, 5)) < 0.6
+    sol = solve_batch(H, c, A, b, mask)
     # Masked rows replaced by a row that can never bind: same solution expected.
     A2 = np.where(mask[..., None], A, 0.0)
     b2 = np.where(mask, b, 1.0)
@@ -316,7 +333,7 @@ def _random_scalar_problems(rng, batch):
 
 def test_closed_form_matches_active_set():
     rng = np.random.default_rng(9)
-    psi0, psi1, l, lo, up = _random_scalar_problems(rng, 2000)
+    psi0, psi1, l, lo, up = _random_scalar_problems(rng, BATCH)
     cf = jax.jit(jax.vmap(qp.solve_scalar_slack_qp))(psi0, psi1, l, lo, up)
     H, c, A, b = jax.vmap(qp.scalar_slack_standard_form)(psi0, psi1, l, lo, up)
     ex = solve_batch(H, c, A, b)
@@ -389,7 +406,7 @@ def test_gradients_match_finite_differences(relaxed):
         # A non-degenerate point: some rows active with multipliers well away from 0.
         for _ in range(100):
             H, c, A, b = (x[0] for x in random_problems(rng, 1, n, k))
-            s = solve_one(H, c, A, b)
+            s = _solve_35(H, c, A, b, np.ones(k, bool))
             lam, res = np.asarray(s.multipliers), np.asarray(A @ s.z - b)
             active = lam > 1e-3
             if 1 <= active.sum() <= 2 and (res[~active] < -1e-3).all() and (lam[active] > 1e-2).all():
@@ -398,12 +415,13 @@ def test_gradients_match_finite_differences(relaxed):
     w = 30.0 if relaxed else 1e4
     solver = qp.ActiveSetQP(relax_weight=w)
 
+    @jax.jit
     def f(H, c, A, b):
         return _objective_of_solution(solver.solve(H, c, A, b), wz, wl)
 
-    sol = solver.solve(H, c, A, b)
+    sol = _solve_35(H, c, A, b, np.ones(k, bool))
     assert int(sol.status._value) == (RELAXED if relaxed else SOLVED)
-    grads = jax.grad(f, argnums=(0, 1, 2, 3))(H, c, A, b)
+    grads = jax.jit(jax.grad(f, argnums=(0, 1, 2, 3)))(H, c, A, b)
     args = [H, c, A, b]
     for i, g in enumerate(grads):
         def fi(x, i=i):
@@ -417,15 +435,12 @@ def test_gradients_match_finite_differences(relaxed):
         np.testing.assert_allclose(g, g_fd, rtol=1e-5, atol=1e-7)
     # forward mode agrees with reverse mode
     tangents = [rng.normal(size=np.shape(x)) for x in args]
-    _, jvp = jax.jvp(f, tuple(args), tuple(tangents))
+    _, jvp = jax.jit(lambda a, t: jax.jvp(f, a, t))(tuple(args), tuple(tangents))
     np.testing.assert_allclose(jvp, sum(np.sum(g * t) for g, t in zip(grads, tangents)), rtol=1e-9)
     if relaxed:  # the relaxation weight is a traced, differentiable leaf
-        g_w = jax.grad(lambda s: _objective_of_solution(s.solve(H, c, A, b), wz, wl))(solver).relax_weight
-        g_w_fd = _fd_grad(
-            lambda x: float(_objective_of_solution(qp.ActiveSetQP(relax_weight=x).solve(H, c, A, b), wz, wl)),
-            np.array(w),
-            eps=1e-4,
-        )
+        of_w = jax.jit(lambda x: _objective_of_solution(qp.ActiveSetQP(relax_weight=x).solve(H, c, A, b), wz, wl))
+        g_w = jax.grad(of_w)(jnp.asarray(w))
+        g_w_fd = _fd_grad(lambda x: float(of_w(jnp.asarray(x))), np.array(w), eps=1e-4)
         np.testing.assert_allclose(g_w, g_w_fd, rtol=1e-5)
 
 
