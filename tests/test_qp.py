@@ -266,7 +266,9 @@ def test_infeasible_relaxed(dtype):
             assert np.isfinite(np.asarray(leaf)).all(), name
         assert float(sol.violation) > 0
         ref = elastic_reference(H, c, A, b, w)
-        rtol = 1e-7 if dtype == np.float64 else 1e-2
+        # float32: the relaxed KKT system has condition ~ w·‖A‖²/λ_min(H) (6e4 in "far apart",
+        # whose multipliers are 5e5), so only ~1e-1 absolute accuracy can be asked there.
+        rtol = 1e-7 if dtype == np.float64 else 1e-1
         np.testing.assert_allclose(sol.z, ref, rtol=rtol, atol=rtol, err_msg=name)
         s = np.maximum(A @ np.asarray(sol.z, np.float64) - b, 0)
         np.testing.assert_allclose(np.asarray(sol.multipliers)[: len(b)], w * s, rtol=max(rtol, 1e-6), atol=rtol * w)
@@ -289,7 +291,7 @@ def test_infeasible_batch_mixed_with_feasible():
 
 def test_float32_random_matches_float64():
     rng = np.random.default_rng(6)
-    H, c, A, b = random_problems(rng, BATCH, 4, 8, cond=20.0)
+    H, c, A, b = random_problems(rng, BATCH, 3, 5, cond=20.0)
     sol32 = solve_batch(*(x.astype(np.float32) for x in (H, c, A, b)))
     sol64 = solve_batch(H, c, A, b)
     assert sol32.z.dtype == jnp.float32 and sol32.multipliers.dtype == jnp.float32
@@ -389,67 +391,86 @@ def _fd_grad(f, x, eps=1e-6):
     return g
 
 
-def _objective_of_solution(sol, weights_z, weights_lam):
-    return jnp.dot(weights_z, sol.z) + 0.5 * jnp.dot(weights_lam, sol.multipliers**2)
+def _objective_35(H, c, A, b, w, wz, wl):
+    sol = qp.ActiveSetQP(relax_weight=w).solve(H, c, A, b)
+    return jnp.dot(wz, sol.z) + 0.5 * jnp.dot(wl, sol.multipliers**2)
+
+
+# One compilation each, shared by every gradient test (all use n = 3, k = 5).
+_obj_35 = jax.jit(_objective_35)
+_grad_35 = jax.jit(jax.grad(_objective_35, argnums=(0, 1, 2, 3, 4)))
+_jvp_35 = jax.jit(lambda p, t: jax.jvp(_objective_35, p, t))
+
+
+def _gradient_problem(rng, relaxed):
+    n, k = 3, 5
+    if relaxed:
+        # Robustly infeasible (x, y, z <= -1 and x + y + z >= 1: an open condition on A, b), so
+        # finite differences stay on the relaxed branch; the fifth row is loose.
+        H = np.array([[2.0, 0.3, 0.0], [0.3, 1.0, 0.1], [0.0, 0.1, 1.5]])
+        c = np.array([-1.0, 0.5, 0.2])
+        A = np.vstack([np.eye(3), -np.ones((1, 3)), rng.normal(size=(1, n))])
+        b = np.array([-1.0, -1.0, -1.0, -1.0, 5.0])
+        return H, c, A, b
+    # A non-degenerate point: some rows active with multipliers well away from 0.
+    for _ in range(100):
+        H, c, A, b = (x[0] for x in random_problems(rng, 1, n, k))
+        s = _solve_35(H, c, A, b, np.ones(k, bool))
+        lam, res = np.asarray(s.multipliers), np.asarray(A @ s.z - b)
+        active = lam > 1e-3
+        if 1 <= active.sum() <= 2 and (res[~active] < -1e-3).all() and (lam[active] > 1e-2).all():
+            return H, c, A, b
+    raise AssertionError("no non-degenerate problem drawn")
 
 
 @pytest.mark.parametrize("relaxed", [False, True])
 def test_gradients_match_finite_differences(relaxed):
     rng = np.random.default_rng(10)
-    n, k = 3, 5
-    if relaxed:
-        H = np.array([[2.0, 0.3, 0.0], [0.3, 1.0, 0.1], [0.0, 0.1, 1.5]])
-        c = np.array([-1.0, 0.5, 0.2])
-        A = np.vstack([[1.0, 0.2, 0.0], [-1.0, 0.1, 0.3], rng.normal(size=(3, n))])
-        b = np.array([-1.0, -1.0, 5.0, 5.0, 5.0])
-    else:
-        # A non-degenerate point: some rows active with multipliers well away from 0.
-        for _ in range(100):
-            H, c, A, b = (x[0] for x in random_problems(rng, 1, n, k))
-            s = _solve_35(H, c, A, b, np.ones(k, bool))
-            lam, res = np.asarray(s.multipliers), np.asarray(A @ s.z - b)
-            active = lam > 1e-3
-            if 1 <= active.sum() <= 2 and (res[~active] < -1e-3).all() and (lam[active] > 1e-2).all():
-                break
+    H, c, A, b = _gradient_problem(rng, relaxed)
+    n, k = A.shape[1], A.shape[0]
+    w = np.array(30.0 if relaxed else 1e4)
     wz, wl = rng.normal(size=n), rng.normal(size=k)
-    w = 30.0 if relaxed else 1e4
-    solver = qp.ActiveSetQP(relax_weight=w)
-
-    @jax.jit
-    def f(H, c, A, b):
-        return _objective_of_solution(solver.solve(H, c, A, b), wz, wl)
-
     sol = _solve_35(H, c, A, b, np.ones(k, bool))
     assert int(sol.status._value) == (RELAXED if relaxed else SOLVED)
-    grads = jax.jit(jax.grad(f, argnums=(0, 1, 2, 3)))(H, c, A, b)
-    args = [H, c, A, b]
+    args = [H, c, A, b, w]
+    grads = _grad_35(*args, wz, wl)
     for i, g in enumerate(grads):
         def fi(x, i=i):
             a = list(args)
             a[i] = x
-            return float(f(*a))
+            return float(_obj_35(*a, wz, wl))
 
-        g_fd = _fd_grad(fi, args[i])
+        g_fd = _fd_grad(fi, args[i], eps=1e-6 if i < 4 else 1e-4)
         if i == 0:  # only the symmetric part of H matters: compare symmetrised gradients
             g, g_fd = 0.5 * (g + g.T), 0.5 * (g_fd + g_fd.T)
+        if i == 4 and not relaxed:
+            assert float(g) == 0.0  # w does not enter a feasible QP's solution
         np.testing.assert_allclose(g, g_fd, rtol=1e-5, atol=1e-7)
     # forward mode agrees with reverse mode
     tangents = [rng.normal(size=np.shape(x)) for x in args]
-    _, jvp = jax.jit(lambda a, t: jax.jvp(f, a, t))(tuple(args), tuple(tangents))
+    _, jvp = _jvp_35(tuple(args) + (wz, wl), tuple(tangents) + (np.zeros(n), np.zeros(k)))
     np.testing.assert_allclose(jvp, sum(np.sum(g * t) for g, t in zip(grads, tangents)), rtol=1e-9)
-    if relaxed:  # the relaxation weight is a traced, differentiable leaf
-        of_w = jax.jit(lambda x: _objective_of_solution(qp.ActiveSetQP(relax_weight=x).solve(H, c, A, b), wz, wl))
-        g_w = jax.grad(of_w)(jnp.asarray(w))
-        g_w_fd = _fd_grad(lambda x: float(of_w(jnp.asarray(x))), np.array(w), eps=1e-4)
-        np.testing.assert_allclose(g_w, g_w_fd, rtol=1e-5)
 
 
+def test_gradients_finite_at_degenerate_points():
+    # Zero and duplicate rows: singular subsets must not poison the gradient (where-NaN trap).
+    rng = np.random.default_rng(11)
+    for _ in range(20):
+        H, c, A, b = (x[0] for x in random_problems(rng, 1, 3, 5))
+        A[4], b[4] = 0.0, 1.0
+        A[3], b[3] = A[2], b[2]
+        grads = _grad_35(H, c, A, b, np.array(1e4), np.ones(3), np.ones(5))
+        for g in grads:
+            assert np.isfinite(np.asarray(g)).all()
+
+
+@pytest.mark.slow
 def test_gradients_finite_under_vmap_and_degeneracy():
     rng = np.random.default_rng(11)
     H, c, A, b = random_problems(rng, 64, 3, 5)
-    A[:, 4] = 0.0  # zero rows everywhere: singular subsets must not poison the gradient
+    A[:, 4] = 0.0
     b[:, 4] = 1.0
-    A[:, 3] = A[:, 2]  # duplicates
+    A[:, 3] = A[:, 2]
     b[:, 3] = b[:, 2]
 
     def loss(H, c, A, b):

@@ -35,9 +35,9 @@ def build_reference(spec: dict):
                              jnp.asarray(spec["phase"]), jnp.asarray(spec["offset"]))
 
 
-def build_controller(spec: dict, model, reference):
-    """One controller variant."""
-    return CONTROLLERS[spec["type"]].build(spec, model, reference)
+def build_controller(spec: dict, model, reference, sample_period: float):
+    """One controller variant (the control period is passed as `spec["sample_period"]`)."""
+    return CONTROLLERS[spec["type"]].build({**spec, "sample_period": sample_period}, model, reference)
 
 
 def build_disturbance(specs: list[dict]):

@@ -92,3 +92,152 @@ def _e2_2_baseline(scenario, output):
                              np.isclose(dth[iw], 0.5) and np.isclose(db[jw], -0.5),
                              f"worst cell Δθ = {dth[iw]:+.1f}, Δb = {db[jw]:+.1f} (RMSEx {rr[iw, jw]:.3g})"))
     return claims
+
+
+def _find(labels, *keys, exclude=()):
+    for label in labels:
+        if all(k in label for k in keys) and not any(e in label for e in exclude):
+            return label
+    return None
+
+
+def _rel(a, b):
+    return abs(a - b) / abs(b)
+
+
+@register_claims("e2.1-arclf-nominal")
+def _e2_1(scenario, output):
+    import jax
+    import jax.numpy as jnp
+
+    claims = []
+    thesis = scenario.thesis
+    for label, traj in output["trajectories"].items():
+        res = output["results"][label]
+        ts = np.asarray(traj.ts)
+        late = ts >= ts[-1] - 10.0
+        claims.append(_claim(f"'{label}': position RMSE ≈ {thesis['rmse_position']} rad as in the thesis (within 10 %)",
+                             _rel(float(res["rmse"]), thesis["rmse_position"]) <= 0.10, f"ours {float(res['rmse']):.4f} rad"))
+        claims.append(_claim(f"'{label}': velocity RMSE ≈ {thesis['rmse_velocity']} rad/s as in the thesis (within 10 %)",
+                             _rel(float(res["rmse_rate"]), thesis["rmse_velocity"]) <= 0.10, f"ours {float(res['rmse_rate']):.4f} rad/s"))
+        rank = np.asarray(jax.vmap(lambda s: s.rank())(traj.discrete_states.stack))
+        t_rank = float(ts[np.argmax(rank >= 2)]) if np.any(rank >= 2) else float("nan")
+        v = np.asarray(traj.diagnostics.v_opt[:, 0])
+        early = np.sqrt(np.mean(v[ts <= max(t_rank, ts[1])] ** 2))
+        late_rms = np.sqrt(np.mean(v[late] ** 2))
+        claims.append(_claim(f"'{label}': v_opt is driven to zero once rank(Z) = 2 (RMS over the last 10 s < 1e-3)",
+                             late_rms < 1e-3, f"rank 2 at t = {t_rank:.2f} s; RMS v_opt {early:.3g} before, {late_rms:.2e} over the last 10 s"))
+        theta_err = float(np.linalg.norm(np.asarray(traj.final_controller_state[0]) - np.asarray(scenario.plant["theta"])))
+        claims.append(_claim(f"'{label}': θ̂ converges to θ* (‖θ̂(T) − θ*‖ < 1e-2)", theta_err < 1e-2,
+                             f"θ̂(T) = {np.round(np.asarray(traj.final_controller_state[0]), 5).tolist()}, error {theta_err:.2e}"))
+        eps = np.asarray(traj.final_controller_state[1].stack.residuals(traj.final_controller_state[0]))[:, 0]
+        claims.append(_claim(f"'{label}': every ε̂_ei converges (max |ε̂_ei(T)| < 1e-2)", np.max(np.abs(eps)) < 1e-2,
+                             f"max |ε̂_ei(T)| = {np.max(np.abs(eps)):.2e}"))
+    return claims
+
+
+@register_claims("e2.2-arclf-surface")
+def _e2_2(scenario, output):
+    axes = output["axes"]
+    dth, db = np.asarray(axes["delta_theta"]), np.asarray(axes["delta_b"])
+    res = output["results"]
+    labels = list(res)
+    ours = _find(labels, "ARCLF")
+    claims = []
+    baselines = [l for l in labels if l != ours]
+    r_ours = res[ours]["rmse"]
+    pos = dth > 0
+    if pos.sum() > 1:
+        spread = r_ours[pos].max() / r_ours[pos].min()
+        claims.append(_claim("(i) the proposed RMSEx stays unchanged and consistent for positive Δθ (max/min <= 1.5 over Δθ > 0)",
+                             spread <= 1.5, f"range {r_ours[pos].min():.4f}–{r_ours[pos].max():.4f} rad"))
+    for base in baselines:
+        rb = res[base]["rmse"]
+        if pos.sum() > 1:
+            means = rb[pos].mean(axis=1)
+            claims.append(_claim(f"(i) the baseline '{base}' RMSEx grows with positive Δθ",
+                                 _mostly_increasing(means[None]) >= 0.75, f"row means {np.round(means, 3).tolist()}"))
+        neg = dth < 0
+        if neg.any() and len(db) > 1:
+            grows = {l: _mostly_increasing(res[l]["rmse"][neg]) for l in (ours, base)}
+            claims.append(_claim(f"(ii) for negative Δθ, RMSEx grows with Δb for both '{ours}' and '{base}', and the proposed is better",
+                                 min(grows.values()) >= 0.75 and np.all(r_ours[neg] < rb[neg]),
+                                 f"share of increasing Δb steps: {', '.join(f'{k}: {v:.0%}' for k, v in grows.items())}; "
+                                 f"proposed lower in {np.mean(r_ours[neg] < rb[neg]):.0%} of the Δθ < 0 cells"))
+        u_ours, u_base = res[ours]["rms_u"], res[base]["rms_u"]
+        claims.append(_claim(f"(iii) the proposed RMSu is lower than '{base}' but similar (mean within 20 %)",
+                             u_ours.mean() < u_base.mean() and _rel(u_ours.mean(), u_base.mean()) <= 0.2,
+                             f"mean RMSu {u_ours.mean():.3f} vs {u_base.mean():.3f} N·m; lower in {np.mean(u_ours < u_base):.0%} of cells"))
+        claims.append(_claim(f"(iv) the proposed RMSEx surface lies below '{base}' everywhere",
+                             np.all(r_ours < rb), f"lower in {np.mean(r_ours < rb):.0%} of cells"))
+    size = np.abs(dth)[:, None] + np.abs(db)[None, :]
+    for metric, what in (("rmse_theta", "weight error"), ("rmse_eps", "ε̂_e error")):
+        if metric in res[ours]:
+            m = res[ours][metric]
+            corr = float(np.corrcoef(size.ravel(), m.ravel())[0, 1]) if m.size > 2 else float("nan")
+            claims.append(_claim(f"(v) Fig. 2.6: the proposed {what} grows with the uncertainty (positive correlation with |Δθ|+|Δb|)",
+                                 corr > 0 if np.isfinite(corr) else None, f"correlation {corr:.2f}; range {m.min():.3g}–{m.max():.3g}"))
+    if "rmse_theta" in res[ours]:
+        m = res[ours]["rmse_theta"]
+        claims.append(_claim("(v) ... but stays in a small ball (weight RMSE < 0.25‖θ*‖ ≈ 0.354 in every cell; 'small' is our reading)",
+                             np.all(m < 0.25 * np.sqrt(2)), f"max {m.max():.3g}"))
+    return claims
+
+
+@register_claims("e2.3-arclbf-push")
+def _e2_3(scenario, output):
+    import jax
+
+    claims = []
+    for label, traj in output["trajectories"].items():
+        res = output["results"][label]
+        ts = np.asarray(traj.ts)
+        e = np.asarray(traj.diagnostics.tracking_error[:, 0])
+        late = (ts >= 20.0) & (ts < 30.0)
+        rmse_late = np.sqrt(np.mean(e[late] ** 2))
+        claims.append(_claim(f"'{label}': accurate tracking once identified (RMSEx over 20–30 s < 0.02 rad)", rmse_late < 0.02,
+                             f"RMSEx(20–30 s) = {rmse_late:.4f} rad, overall {float(res['rmse']):.4f}"))
+        claims.append(_claim(f"'{label}': the velocity ZCBF holds through the push (Δv = 0 at the samples)",
+                             float(res["barrier_violation"]) <= 1e-9, f"Δv = {float(res['barrier_violation']):.3g} rad/s"))
+        rank = np.asarray(jax.vmap(lambda s: s.rank())(traj.discrete_states.stack))
+        t4 = float(ts[np.argmax(rank >= 4)]) if np.any(rank >= 4) else None
+        W2 = np.asarray(traj.controller_states[1])
+        before = (ts >= 20.0) & (ts < 30.0)
+        drift = np.max(np.abs(W2[before][-1] - W2[before][0])) / max(np.max(np.abs(W2[before][0])), 1e-9)
+        claims.append(_claim(f"'{label}': rank(H) reaches 4 and Ŵ settle (relative change of Ŵ2 over 20–30 s < 5 %)",
+                             t4 is not None and drift < 0.05,
+                             f"rank 4 at t = {t4 if t4 is None else round(t4, 2)} s; relative Ŵ2 change {drift:.2%}"))
+        v = np.asarray(traj.diagnostics.v_opt[:, 0])
+        first, settled = np.sqrt(np.mean(v[ts < 5.0] ** 2)), np.sqrt(np.mean(v[before] ** 2))
+        claims.append(_claim(f"'{label}': v_opt is minimised once the dynamics are identified (RMS over 20–30 s < 10 % of the first 5 s)",
+                             settled < 0.1 * first, f"RMS v_opt {first:.3g} (0–5 s) vs {settled:.3g} (20–30 s)"))
+    return claims
+
+
+@register_claims("e2.4-dbeta-grid")
+def _e2_4(scenario, output):
+    axes = output["axes"]
+    res = output["results"]
+    labels = list(res)
+    ours = _find(labels, "ARCLBF")
+    d_values = np.asarray(axes["disturbance.0.magnitude"])
+    claims = []
+    dv = res[ours]["barrier_violation"]
+    claims.append(_claim("(a) the proposed Δv is unchanged and consistent across β and d (range <= 0.02 rad/s)",
+                         dv.max() - dv.min() <= 0.02, f"Δv range {dv.min():.3g}–{dv.max():.3g} rad/s"))
+    for base in (l for l in labels if l != ours):
+        bv = res[base]["barrier_violation"]
+        grows_d = _mostly_increasing(bv.T) if len(d_values) > 1 else None  # along d for each β
+        shrinks_b = _mostly_increasing(-bv) if bv.shape[1] > 1 else None  # along β for each d
+        claims.append(_claim(f"(a) the baseline '{base}' Δv grows with d and shrinks as β grows",
+                             None if grows_d is None or shrinks_b is None else (grows_d >= 0.5 and shrinks_b >= 0.5),
+                             f"Δv range {bv.min():.3g}–{bv.max():.3g}; increasing along d in {grows_d if grows_d is None else f'{grows_d:.0%}'}, "
+                             f"decreasing along β in {shrinks_b if shrinks_b is None else f'{shrinks_b:.0%}'} of the steps (ties count as not)"))
+        for metric, tag in (("rmse", "(b) RMSEx"), ("rms_u", "(c) RMSu"), ("peak_u", "(d) peak |u|")):
+            a, b = res[ours][metric], res[base][metric]
+            claims.append(_claim(f"{tag}: the proposed is below '{base}' at every (d, β)", np.all(a < b),
+                                 f"lower in {np.mean(a < b):.0%} of cells; proposed {a.min():.3g}–{a.max():.3g}, baseline {b.min():.3g}–{b.max():.3g}"))
+        claims.append(_claim(f"conclusion vs '{base}': lower Δv, RMSEx, RMSu and peak |u| for every β and d",
+                             all(np.all(res[ours][m] <= res[base][m] - (0 if m != 'barrier_violation' else -1e-12)) for m in ("rmse", "rms_u", "peak_u"))
+                             and np.all(dv <= bv + 1e-12), "all four metrics at every cell"))
+    return claims

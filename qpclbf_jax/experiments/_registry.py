@@ -159,13 +159,22 @@ class ControllerType:
 
     Attributes:
         fields: Its fields.
-        build: `(spec, model, reference) -> AbstractController`.
+        build: `(spec, model, reference) -> AbstractController`. The runners add the control period
+            as `spec["sample_period"]` (for estimators that need it).
         check: Optional cross-field check `(where, spec) -> None` (raises via `fail`).
+        extra_metrics: Optional `(trajectory, plant, controller) -> dict[str, scalar]`, jittable,
+            computed inside the (vmapped) run from the saved samples, e.g. parameter-error RMSE.
+        extra_metric_names: The keys `extra_metrics` returns (usable in `[sweep] metrics`).
+        figures: Optional `(scenario, label, trajectory, plant, controller, out_dir) -> list[str]`
+            writing controller-specific figures of a single run (filenames returned).
     """
 
     fields: dict[str, Field]
     build: Callable
     check: Callable | None = None
+    extra_metrics: Callable | None = None
+    extra_metric_names: tuple[str, ...] = ()
+    figures: Callable | None = None
 
 
 PLANTS: dict[str, PlantType] = {}

@@ -14,7 +14,7 @@ import numpy as np
 from ..sim import simulate
 from ..sweep import grid_sweep, plot_surfaces
 from ._build import build_controller, build_disturbance, build_plant, build_reference, perturb_plant, simulate_kwargs
-from ._registry import RUNNERS, register_runner
+from ._registry import CONTROLLERS, RUNNERS, register_runner
 from ._claims import evaluate_claims
 
 METRIC_LABELS = {
@@ -26,6 +26,8 @@ METRIC_LABELS = {
     "barrier_violation_integral": "∫ violation dt",
     "saturation_fraction": "saturation fraction",
     "relaxed_fraction": "relaxed-QP fraction",
+    "rmse_theta": "RMSE of θ̂ − θ_true",
+    "rmse_eps": "RMSE of ε̂_e over stored points",
 }
 
 
@@ -58,14 +60,14 @@ def quick_version(scenario):
     return scenario
 
 
-def _metrics_to_numpy(metrics):
+def _to_numpy(metrics: dict) -> dict:
     out = {}
-    for f in dataclasses.fields(metrics):
-        value = np.asarray(getattr(metrics, f.name))
+    for name, value in metrics.items():
+        value = np.asarray(value)
         # Single-output/single-input metrics are reported as scalars per cell.
-        if value.ndim >= 1 and value.shape[-1] == 1 and f.name not in ("diverged", "num_samples"):
+        if value.ndim >= 1 and value.shape[-1] == 1 and name not in ("diverged", "num_samples"):
             value = value[..., 0]
-        out[f.name] = value
+        out[name] = value
     return out
 
 
@@ -74,12 +76,28 @@ def _environment():
             "x64": bool(jax.config.jax_enable_x64), "date": time.strftime("%Y-%m-%d %H:%M:%S")}
 
 
+def _run_metrics(variant, traj, plant, controller):
+    """`Metrics` as a dict, plus the controller type's extra metrics (jittable)."""
+    out = {f.name: getattr(traj.metrics, f.name) for f in dataclasses.fields(traj.metrics)}
+    extra = CONTROLLERS[variant["type"]].extra_metrics
+    if extra is not None:
+        out.update(extra(traj, plant, controller))
+    return out
+
+
+def _split_point(point):
+    plant_axes = {k: v for k, v in point.items() if "." not in k}
+    controller_axes = {k.split(".", 1)[1]: v for k, v in point.items() if k.startswith("controller.")}
+    disturbance_axes = {tuple(k.split(".")[1:]): v for k, v in point.items() if k.startswith("disturbance.")}
+    return plant_axes, controller_axes, disturbance_axes
+
+
 @register_runner("surface")
 def run_surface(scenario, out_dir: Path, progress: Progress):
-    """The surface runner: every variant over the Δθ × Δb grid, one vmapped call each."""
+    """The surface runner: every variant over the sweep grid (plant uncertainty, controller gains,
+    disturbance parameters), one vmapped call per variant."""
     plant0, model = build_plant(scenario.plant), build_plant(scenario.model)
     reference = build_reference(scenario.reference)
-    disturbance = build_disturbance(scenario.disturbances)
     kwargs = simulate_kwargs(scenario.simulation)
     x0 = jnp.asarray(scenario.simulation["x0"])
     axes = {k: jnp.asarray(v) for k, v in scenario.sweep["axes"].items()}
@@ -87,11 +105,18 @@ def run_surface(scenario, out_dir: Path, progress: Progress):
     steps = round(scenario.simulation["t_final"] / scenario.simulation["dt"])
     results, timings = {}, {}
     for i, variant in enumerate(scenario.variants):
-        controller = build_controller(variant, model, reference)
 
-        def cell(controller=controller, **point):
-            plant = perturb_plant(scenario.plant, plant0, **point)
-            return simulate(plant, controller, x0, disturbance=disturbance, **kwargs).metrics
+        def cell(variant=variant, **point):
+            plant_axes, controller_axes, disturbance_axes = _split_point(point)
+            plant = perturb_plant(scenario.plant, plant0, **plant_axes) if plant_axes else plant0
+            # Swept gains enter the build as traced values: one compile for the whole grid.
+            controller = build_controller({**variant, **controller_axes}, model, reference, scenario.simulation["dt"])
+            specs = [dict(d) for d in scenario.disturbances]
+            for (index, name), value in disturbance_axes.items():
+                specs[int(index)][name] = value
+            disturbance = build_disturbance(specs)
+            traj = simulate(plant, controller, x0, disturbance=disturbance, **kwargs)
+            return _run_metrics(variant, traj, plant, controller)
 
         progress(f"variant {i + 1}/{len(scenario.variants)} '{variant['label']}': {num_cells} cells x {steps} steps "
                  f"in one vmapped call (compiling, then running)...")
@@ -102,20 +127,20 @@ def run_surface(scenario, out_dir: Path, progress: Progress):
         timings[variant["label"]] = {"seconds_including_compile": elapsed,
                                      "sim_steps_per_second": num_cells * steps / elapsed}
         progress(f"  done in {elapsed:.1f} s ({num_cells * steps / elapsed:,.0f} sim-steps/s incl. compile)")
-        results[variant["label"]] = _metrics_to_numpy(grid.outputs)
+        results[variant["label"]] = _to_numpy(grid.outputs)
     axis_values = {k: np.asarray(v) for k, v in axes.items()}
     names = list(axis_values)
     figures = []
     for metric in scenario.sweep["metrics"]:
         path = out_dir / f"{scenario.name}_{metric}.png"
-        surfaces = [(label, res[metric]) for label, res in results.items()]
+        surfaces = [(label, res[metric]) for label, res in results.items() if metric in res]
         if len(names) == 1:  # a line: plot it as a one-row surface
             x, y, surfaces = axis_values[names[0]], np.zeros(1), [(lbl, z[:, None]) for lbl, z in surfaces]
             y_name = "-"
         else:
             x, y, y_name = axis_values[names[0]], axis_values[names[1]], names[1]
-        spread = any(np.nanmax(r[metric]) / max(np.nanmin(r[metric]), 1e-12) > 50 for r in results.values())
-        plot_surfaces(x, y, surfaces, x_label=names[0], y_label=y_name, z_label=METRIC_LABELS[metric],
+        spread = any(np.nanmax(r[metric]) / max(np.nanmin(r[metric]), 1e-12) > 50 for r in results.values() if metric in r)
+        plot_surfaces(x, y, surfaces, x_label=names[0], y_label=y_name, z_label=METRIC_LABELS.get(metric, metric),
                       title=f"{scenario.title} ({scenario.figure})", path=path, log_z=metric == "rmse" and spread)
         figures.append(path.name)
     return {"axes": {k: v.tolist() for k, v in axis_values.items()}, "results": results, "timings": timings,
@@ -132,19 +157,23 @@ def run_single(scenario, out_dir: Path, progress: Progress):
     disturbance = build_disturbance(scenario.disturbances)
     kwargs = simulate_kwargs(scenario.simulation)
     x0 = jnp.asarray(scenario.simulation["x0"])
-    results, trajectories, timings = {}, {}, {}
+    results, trajectories, timings, figures = {}, {}, {}, []
     for i, variant in enumerate(scenario.variants):
-        controller = build_controller(variant, model, reference)
+        controller = build_controller(variant, model, reference, scenario.simulation["dt"])
         progress(f"variant {i + 1}/{len(scenario.variants)} '{variant['label']}': simulating...")
         start = time.perf_counter()
         traj = simulate(plant, controller, x0, disturbance=disturbance, **kwargs)
-        jax.block_until_ready(traj)
+        metrics = jax.jit(lambda tr, c: _run_metrics(variant, tr, plant, c))(traj, controller)
+        jax.block_until_ready((traj, metrics))
         timings[variant["label"]] = {"seconds_including_compile": time.perf_counter() - start}
-        results[variant["label"]] = _metrics_to_numpy(traj.metrics)
+        results[variant["label"]] = _to_numpy(metrics)
         trajectories[variant["label"]] = traj
+        extra_figures = CONTROLLERS[variant["type"]].figures
+        if extra_figures is not None:
+            figures += extra_figures(scenario, variant["label"], traj, plant, controller, out_dir)
     path = out_dir / f"{scenario.name}_trajectories.png"
     plot_trajectories(scenario, trajectories, reference, path)
-    return {"results": results, "timings": timings, "figures": [path.name]}
+    return {"results": results, "timings": timings, "figures": [path.name] + figures, "trajectories": trajectories}
 
 
 def _jsonable(value):
@@ -170,11 +199,14 @@ def format_table(scenario, output) -> str:
     if scenario.runner == "surface":
         axes = output["axes"]
         metrics = scenario.sweep["metrics"]
-        header = f"{'variant':<28}" + "".join(f"{METRIC_LABELS[m]:>26}" for m in metrics)
+        header = f"{'variant':<28}" + "".join(f"{METRIC_LABELS.get(m, m):>26}" for m in metrics)
         lines += ["min / median / max over the grid:", header]
         for label, res in output["results"].items():
             row = f"{label:<28}"
             for m in metrics:
+                if m not in res:
+                    row += f"{'—':>26}"
+                    continue
                 v = res[m]
                 row += f"{np.nanmin(v):>8.3g} /{np.nanmedian(v):>7.3g} /{np.nanmax(v):>7.3g}"
             lines.append(row)
@@ -183,16 +215,16 @@ def format_table(scenario, output) -> str:
         for label, res in output["results"].items():
             values = np.asarray(res[first])
             if len(names) == 1:
-                lines += ["", f"{METRIC_LABELS[first]} of '{label}' along {names[0]}:",
+                lines += ["", f"{METRIC_LABELS.get(first, first)} of '{label}' along {names[0]}:",
                           "  " + "".join(f"{a:>8.3g}" for a in axes[names[0]]), "  " + "".join(f"{v:>8.3f}" for v in values)]
                 continue
-            lines += ["", f"{METRIC_LABELS[first]} of '{label}' (rows {names[0]}, columns {names[1]}):",
+            lines += ["", f"{METRIC_LABELS.get(first, first)} of '{label}' (rows {names[0]}, columns {names[1]}):",
                       f"  {'':>7}" + "".join(f"{b:>7.3g}" for b in axes[names[1]])]
             for i, a in enumerate(axes[names[0]]):
                 lines.append(f"  {a:>+7.3g}" + "".join(f"{values[i, j]:>7.3f}" for j in range(len(axes[names[1]]))))
     else:
         names = ["rmse", "rmse_rate", "rms_u", "peak_u", "barrier_violation", "relaxed_fraction"]
-        lines.append(f"{'variant':<28}" + "".join(f"{METRIC_LABELS[m]:>26}" for m in names))
+        lines.append(f"{'variant':<28}" + "".join(f"{METRIC_LABELS.get(m, m):>26}" for m in names))
         for label, res in output["results"].items():
             lines.append(f"{label:<28}" + "".join(f"{float(np.ravel(res[m])[0]):>26.4g}" for m in names))
     if output.get("claims"):
@@ -232,6 +264,7 @@ def run_scenario(scenario, out_dir, *, quick: bool = False, progress: Progress |
         "environment": _environment(),
         **output,
     }
+    document.pop("trajectories", None)
     (out_dir / f"{scenario.name}.json").write_text(json.dumps(_jsonable(document), indent=1))
     output["table"] = format_table(scenario, output)
     return output

@@ -95,31 +95,56 @@ def _simulation(where, table, state_dim):
     return sim
 
 
-def _axis(where, value, lower):
-    if isinstance(value, dict):
-        spec = check_table(where, value, {"start": Field("number", REQUIRED), "stop": Field("number", REQUIRED),
-                                          "num": Field("int", REQUIRED, positive=True)})
-        values = np.round(np.linspace(spec["start"], spec["stop"], spec["num"]), 12).tolist()
-    else:
-        values = check_field(where, value, Field("vector"))
-        if not values:
-            fail(where, "expected at least one value")
-    if lower is not None and min(values) <= lower:
-        fail(where, f"multiplicative uncertainty must lie in ({lower:g}, inf) (the plant's sign must not flip), got min {min(values)}")
-    return values
+def _axis_bounds(where, name, plant_type, variants, disturbances):
+    """Which quantity a sweep axis varies, and the Field that bounds its values."""
+    if name in plant_type.sweep_axes:
+        return Field("vector", greater_than=plant_type.sweep_axes[name])
+    parts = name.split(".")
+    if parts[0] == "controller" and len(parts) == 2:
+        for v in variants:
+            f = CONTROLLERS[v["type"]].fields.get(parts[1])
+            if f is None or f.kind != "number":
+                fail(f"{where}.axes.{name}", f"'{parts[1]}' is not a numeric field of controller type {v['type']!r}")
+        f = CONTROLLERS[variants[0]["type"]].fields[parts[1]]
+        return Field("vector", positive=f.positive, nonnegative=f.nonnegative, nonzero=f.nonzero)
+    if parts[0] == "disturbance" and len(parts) == 3 and parts[1].isdigit():
+        i = int(parts[1])
+        if i >= len(disturbances):
+            fail(f"{where}.axes.{name}", f"there are only {len(disturbances)} [[disturbance]] entries")
+        f = DISTURBANCE_TYPES[disturbances[i]["type"]].get(parts[2])
+        if f is None or f.kind not in ("number", "vector"):
+            fail(f"{where}.axes.{name}", f"'{parts[2]}' is not a numeric field of disturbance type {disturbances[i]['type']!r}")
+        return Field("vector", positive=f.positive, nonnegative=f.nonnegative)
+    fail(f"{where}.axes.{name}", f"unknown axis; expected one of {sorted(plant_type.sweep_axes)}, "
+         "'controller.<numeric field>' or 'disturbance.<index>.<numeric field>'")
 
 
-def _sweep(where, table, plant_type):
-    table = check_table(where, table, {"axes": Field("table", REQUIRED), "metrics": Field("list", ["rmse", "rms_u"], choices=METRIC_NAMES)})
+def _sweep(where, table, plant_type, variants, disturbances):
+    table = check_table(where, table, {"axes": Field("table", REQUIRED), "metrics": Field("list", ["rmse", "rms_u"])})
     axes = table["axes"]
-    allowed = plant_type.sweep_axes
-    unknown = sorted(set(axes) - set(allowed))
-    if unknown:
-        fail(f"{where}.axes.{unknown[0]}", f"unknown axis; this plant sweeps {sorted(allowed)}")
-    if not axes:
-        fail(f"{where}.axes", f"expected at least one axis from {sorted(allowed)}")
-    return {"axes": {name: _axis(f"{where}.axes.{name}", axes[name], allowed[name]) for name in axes},
-            "metrics": table["metrics"]}
+    if not axes or len(axes) > 2:
+        fail(f"{where}.axes", "expected one or two axes")
+    out = {}
+    for name, value in axes.items():
+        bounds = _axis_bounds(where, name, plant_type, variants, disturbances)
+        if isinstance(value, dict):
+            spec = check_table(f"{where}.axes.{name}", value, {"start": Field("number", REQUIRED), "stop": Field("number", REQUIRED),
+                                                               "num": Field("int", REQUIRED, positive=True)})
+            value = np.round(np.linspace(spec["start"], spec["stop"], spec["num"]), 12).tolist()
+        if bounds.greater_than is not None:
+            low = min(value) if isinstance(value, list) and value and all(isinstance(v, (int, float)) for v in value) else None
+            if low is not None and low <= bounds.greater_than:
+                fail(f"{where}.axes.{name}", f"multiplicative uncertainty must lie in ({bounds.greater_than:g}, inf) "
+                     f"(the plant's sign must not flip), got min {low}")
+        values = check_field(f"{where}.axes.{name}", value, bounds)
+        if not values:
+            fail(f"{where}.axes.{name}", "expected at least one value")
+        out[name] = values
+    # An extra metric (e.g. Fig. 2.6's parameter error) is plotted for the variants that provide it.
+    extra = set.union(*(set(CONTROLLERS[v["type"]].extra_metric_names) for v in variants))
+    for i, m in enumerate(table["metrics"]):
+        check_field(f"{where}.metrics[{i}]", m, Field("string", choices=tuple(METRIC_NAMES) + tuple(sorted(extra))))
+    return {"axes": out, "metrics": table["metrics"]}
 
 
 @dataclass
@@ -212,7 +237,7 @@ def parse_scenario(data: dict, source: str = "<dict>") -> Scenario:
     if not isinstance(disturbances_in, list):
         fail("disturbance", "expected an array of tables [[disturbance]]")
     disturbances = [_typed(f"disturbance[{i}]", d, DISTURBANCE_TYPES) for i, d in enumerate(disturbances_in)]
-    sweep = _sweep("sweep", data["sweep"], plant_type) if "sweep" in data else None
+    sweep = _sweep("sweep", data["sweep"], plant_type, variants, disturbances) if "sweep" in data else None
     if head["runner"] == "surface" and sweep is None:
         fail("sweep", "required for runner 'surface'")
     thesis = data.get("thesis", {})

@@ -14,6 +14,7 @@ from ._select import dual_active_set
 from ._kkt import (
     Whitened,
     feas_rtol,
+    gi_rtol,
     kkt_score,
     kkt_solve,
     ldl_solve,
@@ -247,8 +248,9 @@ def _solve_exact(H, c, A, b, mask, relax_weight, method, max_iter, max_relax_ite
         exact_converged = jnp.array(True)
     else:
         sg = jax.lax.stop_gradient
+        gi_tol = jnp.asarray(gi_rtol(dtype), dtype)
         active_exact, feasible, exact_converged = dual_active_set(
-            sg(W.V), sg(W.y), Ms, sg(b), mask, tol, max_iter, rtol
+            sg(W.V), sg(W.y), Ms, sg(b), mask, gi_tol, max_iter, rtol
         )
     active_relax, converged = elastic_newton(W, b, mask, w, feasible, max_relax_iter, rtol, tol)
     sol = finish(W, A, b, mask, w, feasible, active_exact, active_relax, converged, rtol)

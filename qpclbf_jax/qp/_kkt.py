@@ -130,6 +130,14 @@ def pivot_rtol(dtype) -> float:
     return float(jnp.finfo(dtype).eps) ** 0.75
 
 
+def gi_rtol(dtype) -> float:
+    r"""Row-relative stopping tolerance of the dual active-set method: $10\,\varepsilon^{3/4}$.
+
+    1.8e-11 in float64, 6.5e-5 in float32; rows are scaled by the size of their rounding error.
+    """
+    return 10.0 * float(jnp.finfo(dtype).eps) ** 0.75
+
+
 def feas_rtol(dtype) -> float:
     r"""Relative KKT tolerance deciding feasibility/convergence: $10\sqrt{\varepsilon}$."""
     return 10.0 * float(jnp.finfo(dtype).eps) ** 0.5

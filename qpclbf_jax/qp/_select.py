@@ -45,13 +45,18 @@ def _gi_native(V, y, M, b, mask, tol, max_iter: int, rtol: float):
     eye_m = jnp.eye(m, dtype=V.dtype).reshape((m, m) + ex)
     one = jnp.ones_like(tol)
     zero = jnp.zeros_like(tol)
+    Vnorm = jnp.sqrt(_usum(V * V, 0))  # |V_i| = |a_i|_{H^{-1}}, (k, *B)
 
     def body(carry):
         u, lam_s, used, srow, Vs, p, lam_p, done, infeasible, it = carry
         stopped = done | infeasible
-        res = _usum(V * u[:, None], 0) - b  # (A z - b), (k, *B)
+        Vtu = V * u[:, None]
+        res = _usum(Vtu, 0) - b  # (A z - b), (k, *B)
+        # Row-wise scale of the residual, 1 + |b_i| + |V_i| |u|: the rounding error of a_i^T z - b_i
+        # is proportional to it, so `tol` is relative to it (not to the far-away z_u).
+        row_scale = 1 + jnp.abs(b) + Vnorm * jnp.sqrt(_usum(u * u, 0))[None]
         in_S = functools.reduce(jnp.logical_or, [used[s][None] & (srow[s][None] == rows) for s in range(m)])
-        viol = jnp.where(mask & ~in_S, res, -jnp.inf)
+        viol = jnp.where(mask & ~in_S, res / row_scale, -jnp.inf)
         need_new = p < 0
         p = jnp.where(need_new, jnp.argmax(viol, axis=0).astype(jnp.int32), p)
         lam_p = jnp.where(need_new, zero, lam_p)
@@ -166,7 +171,8 @@ def dual_active_set(
     depends on $A_S$) and no multiplier blocks, the QP is infeasible. The dual objective
     increases at every full step, so the method stops after finitely many steps. Each step
     re-solves the fixed-size masked $k\times k$ system from scratch (no factor updates, so no
-    drift). It stops when no row is violated by more than `tol`.
+    drift). It stops when no row is violated by more than `tol` relative to
+    $1 + |b_i| + \lVert a_i\rVert_{H^{-1}}\lVert z\rVert_H$ (the scale of its rounding error).
 
     All inputs must be constants of the differentiation (`jax.lax.stop_gradient`).
 
