@@ -62,3 +62,14 @@ def test_residuals_use_current_estimate_and_mask():
 def test_bad_capacity():
     with pytest.raises(ValueError, match="capacity"):
         HistoryStack.empty(0, (1, 2))
+
+
+@pytest.mark.parametrize("r", [1, 2, 3, 5])
+def test_min_eigenvalue_matches_lapack(r):
+    from qpclbf_jax.laws._history_stack import min_eigenvalue
+
+    M = jax.random.normal(jax.random.PRNGKey(r), (100, r, r + 1))
+    H = M @ jnp.swapaxes(M, -1, -2)
+    ours = np.asarray(jax.jit(jax.vmap(min_eigenvalue))(H))
+    ref = np.linalg.eigvalsh(np.asarray(H))
+    np.testing.assert_allclose(ours, ref[:, 0], atol=1e-12 * np.max(ref))

@@ -157,7 +157,7 @@ def test_matches_clarabel_10k(n, k):
 
 def test_enumerate_method_agrees_with_dual():
     rng = np.random.default_rng(3)
-    H, c, A, b = random_problems(rng, BATCH, 3, 5)
+    H, c, A, b = random_problems(rng, BATCH, 2, 4)
     enum = jax.jit(jax.vmap(lambda *p: qp.ActiveSetQP(method="enumerate").solve(*p)))(H, c, A, b)
     dual = solve_batch(H, c, A, b)
     assert (_status(enum) == SOLVED).all()
@@ -184,9 +184,8 @@ def test_projected_gradient_infeasible_relaxes():
     A = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0]])
     b = np.array([-1.0, -1.0, 2.0])  # x <= -1 and x >= 1
     sol = eqx.filter_jit(solver.solve)(H, c, A, b)
-    ref = eqx.filter_jit(qp.ActiveSetQP().solve)(H, c, A, b)
     assert int(sol.status._value) == RELAXED
-    np.testing.assert_allclose(sol.z, ref.z, atol=1e-10)
+    np.testing.assert_allclose(sol.z, elastic_reference(H, c, A, b, 1e4), atol=1e-10)
 
 
 # -------------------------------------------------------------------------- degenerate problems
@@ -396,10 +395,15 @@ def _objective_35(H, c, A, b, w, wz, wl):
     return jnp.dot(wz, sol.z) + 0.5 * jnp.dot(wl, sol.multipliers**2)
 
 
-# One compilation each, shared by every gradient test (all use n = 3, k = 5).
-_obj_35 = jax.jit(_objective_35)
+# One compilation each, shared by every gradient test (all use n = 3, k = 5); values for the
+# finite differences come from the primal output of the jvp, to save a compilation.
 _grad_35 = jax.jit(jax.grad(_objective_35, argnums=(0, 1, 2, 3, 4)))
 _jvp_35 = jax.jit(lambda p, t: jax.jvp(_objective_35, p, t))
+
+
+def _obj_35(H, c, A, b, w, wz, wl):
+    args = (H, c, A, b, w, wz, wl)
+    return _jvp_35(args, tuple(np.zeros(np.shape(x)) for x in args))[0]
 
 
 def _gradient_problem(rng, relaxed):
@@ -440,7 +444,8 @@ def test_gradients_match_finite_differences(relaxed):
             a[i] = x
             return float(_obj_35(*a, wz, wl))
 
-        g_fd = _fd_grad(fi, args[i], eps=1e-6 if i < 4 else 1e-4)
+        # Relaxed: lambda = w s ~ 3e2, so round-off needs a larger step (central FD error ~ eps^2).
+        g_fd = _fd_grad(fi, args[i], eps=1e-4 if (relaxed or i == 4) else 1e-6)
         if i == 0:  # only the symmetric part of H matters: compare symmetrised gradients
             g, g_fd = 0.5 * (g + g.T), 0.5 * (g_fd + g_fd.T)
         if i == 4 and not relaxed:

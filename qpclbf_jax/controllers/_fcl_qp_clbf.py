@@ -213,6 +213,10 @@ class FCLQPCLBF(AbstractController):
         enforce_barriers: Add the eZCBF rows (static; False in Cases 1 and 3).
         measurement_noise: Optional sensor noise added to $X$ in `sample` *and* `rate`, so the filters
             see it too (pass it here, not to `simulate`).
+        record_period: Offer a candidate to the stack only at samples $t$ that are multiples of it
+            (0, the default: every sample). A large vmapped sweep uses it to skip the $\sigma_{min}$
+            trials on most samples; the predicate depends on $t$ only, so it stays a real
+            `lax.cond` under `vmap`.
     """
 
     reference: AbstractReference
@@ -227,13 +231,16 @@ class FCLQPCLBF(AbstractController):
     barrier_gains: Float[Array, " n"] = eqx.field(converter=as_float, default=(10.0,))
     enforce_barriers: bool = eqx.field(static=True, default=False)
     measurement_noise: AbstractDisturbance | None = None
+    record_period: Float[Array, ""] = eqx.field(converter=as_float, default=0.0)
 
     def __check_init__(self):
+        _check_gain_scalar("FCLQPCLBF", "record_period", self.record_period, positive=False)
+        if isinstance(self.model, AbstractIsolatedPlant):
+            r = jax.eval_shape(self.model.regressor, jnp.zeros((self.model.order,))).shape[0]
+            if r + 1 != self.law.num_parameters:
+                raise ValueError(f"FCLQPCLBF.law.gamma must be ({r + 1}, {r + 1}) for a basis of size r = {r}, got {self.law.gamma.shape}.")
         _check_outer("FCLQPCLBF", self.model, self.clf, self.u_max, self.slack_weight, self.barrier_lower,
                      self.barrier_upper, self.barrier_gains, self.theta0, self.law.num_parameters)
-        r = jax.eval_shape(self.model.regressor, jnp.zeros((self.model.order,))).shape[0]
-        if r + 1 != self.law.num_parameters:
-            raise ValueError(f"FCLQPCLBF.law.gamma must be ({r + 1}, {r + 1}) for a basis of size r = {r}, got {self.law.gamma.shape}.")
 
     def _outer(self) -> _Ch5Outer:
         return _Ch5Outer(self.reference, self.model, self.clf, self.u_max, self.slack_weight, self.barrier_lower,
@@ -259,7 +266,10 @@ class FCLQPCLBF(AbstractController):
         outer = self._outer()
         u, v, rho, status, V, h, xi, *_ = outer.solve(continuous.theta_hat, X, t)
         Y_f = self.law.filtered_regressor(X, continuous.filters)
-        stack, _ = self.law.record(discrete, Y_f, continuous.filters.z)
+        period = self.record_period
+        phase = t / jnp.where(period > 0, period, 1.0)
+        due = (period <= 0) | (jnp.abs(phase - jnp.round(phase)) < 1e-6)
+        stack = jax.lax.cond(due, lambda s: self.law.record(s, Y_f, continuous.filters.z)[0], lambda s: s, discrete)
         return jnp.reshape(u, (1,)), stack, outer.diagnostics(xi, V, v, rho, status, h)
 
     def rate(self, t, x, u, continuous, discrete):

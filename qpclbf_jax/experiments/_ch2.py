@@ -63,7 +63,7 @@ def _arclf_extra_metrics(traj, plant, controller):
     so θ̂ converges to a biased value (spec §4.2); this RMSE then measures that bias.
     """
     theta = traj.controller_states
-    err = theta - plant.theta
+    err = theta - plant.theta[None]
     eps = jax.vmap(lambda stack, th: stack.residuals(th)[:, 0])(traj.discrete_states.stack, theta)
     counts = jnp.maximum(jnp.sum(traj.discrete_states.stack.mask), 1)
     return {"rmse_theta": jnp.sqrt(jnp.mean(jnp.sum(err**2, axis=-1))),

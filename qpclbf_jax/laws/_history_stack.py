@@ -35,10 +35,40 @@ def _information(regressors, mask):
     return jnp.einsum("mqr,mqs->rs", weighted, regressors)
 
 
+def min_eigenvalue(H: Float[Array, "r r"], sweeps: int = 8) -> Float[Array, ""]:
+    """Smallest eigenvalue of a small symmetric matrix, in straight-line elementwise code.
+
+    `jnp.linalg.eigvalsh` is a LAPACK call on CPU whose per-call overhead dominates a closed
+    loop that evaluates it `capacity + 1` times per sample; here r = 1, 2 use the closed form
+    and larger r a fixed number of cyclic Jacobi sweeps (quadratically convergent: 8 sweeps
+    reach round-off for the r <= 8 of this library), which XLA fuses and vmaps.
+    """
+    r = H.shape[0]
+    if r == 1:
+        return H[0, 0]
+    if r == 2:
+        a, b, c = H[0, 0], H[0, 1], H[1, 1]
+        return 0.5 * (a + c) - jnp.sqrt(0.25 * (a - c) ** 2 + b**2)
+    A = 0.5 * (H + H.T)
+    for _ in range(sweeps):
+        for p in range(r - 1):
+            for q in range(p + 1, r):
+                app, aqq, apq = A[p, p], A[q, q], A[p, q]
+                small = jnp.abs(apq) < 1e-300
+                theta = (aqq - app) / jnp.where(small, 1.0, 2.0 * apq)
+                t = jnp.sign(theta) / (jnp.abs(theta) + jnp.sqrt(theta**2 + 1.0))
+                t = jnp.where(theta == 0, 1.0, t)
+                t = jnp.where(small, 0.0, t)
+                c = 1.0 / jnp.sqrt(t**2 + 1.0)
+                sn = t * c
+                rot = jnp.eye(r, dtype=A.dtype).at[p, p].set(c).at[q, q].set(c).at[p, q].set(sn).at[q, p].set(-sn)
+                A = rot.T @ A @ rot
+    return jnp.min(jnp.diagonal(A))
+
+
 def _sigma_min(regressors, mask):
     H = jax.lax.stop_gradient(_information(regressors, mask))
-    lam = jnp.linalg.eigvalsh(H)[0]
-    return jnp.sqrt(jnp.maximum(lam, 0.0))
+    return jnp.sqrt(jnp.maximum(min_eigenvalue(H), 0.0))
 
 
 class HistoryStack(eqx.Module):

@@ -2,3 +2,8 @@
 
 from ._base import AbstractPlant as AbstractPlant, AbstractSecondOrderPlant as AbstractSecondOrderPlant
 from ._pendulum import InvertedPendulum as InvertedPendulum
+from ._underactuated import AbstractUnderactuatedPlant as AbstractUnderactuatedPlant
+from ._foot_leg import FootLeg as FootLeg
+from ._crane import OverheadCrane as OverheadCrane
+from ._mass_damper import AbstractIsolatedPlant as AbstractIsolatedPlant, MassDamper as MassDamper
+from ._underwater_vehicle import UnderwaterVehicle as UnderwaterVehicle

@@ -155,25 +155,30 @@ def elastic_newton(
 
 
 class ActiveSetQP(AbstractQPSolver):
-    r"""Exact solver for small dense QPs by active-set enumeration and one KKT solve.
+    r"""Exact solver for small dense QPs: identify the optimal active set, then one KKT solve.
 
     Solves $\min_z \tfrac12 z^\top H z + c^\top z$ s.t. $A z \le b$ (rows in `row_mask`) with
     $H \succ 0$, in three steps:
 
     1. *Whitening.* $H = LL^\top$; $V = L^{-1}A^\top$, $M = V^\top V = AH^{-1}A^\top$ and
        $r = A z_u - b$ with $z_u = -H^{-1}c$ (all unrolled, `_kkt.py`).
-    2. *Selection* (under `jax.lax.stop_gradient`). Every subset $S$ of at most $\min(n, k)$
-       rows is tried at once: $\lambda_S = M_{SS}^{-1} r_S$, and the subset with the smallest KKT
-       violation wins (`enumerate_active_sets`). That violation is ~0 iff the QP is feasible.
+    2. *Selection* of the optimal active set, under `jax.lax.stop_gradient`:
+       - `method="dual"` (default): the dual method of Goldfarb and Idnani (`dual_active_set`),
+         finite and exact; from $z_u$ it adds the most violated row and drops rows whose
+         multiplier would turn negative, at $O(k\min(n,k)^2)$ per step. Under `vmap` it batches
+         through its own batch-last rule, and runs until the slowest element has finished.
+       - `method="enumerate"`: every subset of at most $\min(n, k)$ rows is tried at once
+         ($\lambda_S = M_{SS}^{-1} r_S$) and the one with the smallest KKT violation wins
+         (`enumerate_active_sets`; 163 subsets for $n=4$, $k=8$). Branch-free, but more work.
     3. *One KKT solve* on the selected set, with a fixed-size masked $k\times k$ system
        ($\lambda_i = 0$ rows for inactive $i$), differentiable in every input. `jax.grad` and
        `jax.jvp` through `solve` therefore give the exact derivative of the solution map for the
-       optimal active set (implicit differentiation of the KKT system), and unselected singular
-       subsets cannot produce NaN gradients.
+       optimal active set (implicit differentiation of the KKT system, not a smoothing), and
+       singular subsets that are not selected cannot produce NaN gradients.
 
-    **Relaxation.** When no subset gives a KKT point (best violation above
-    $10\sqrt{\varepsilon}\,(1 + \max_i |r_i|)$) the QP has no feasible point, and the elastic
-    problem
+    **Relaxation.** When the QP has no feasible point (the dual method meets a violated row
+    that depends linearly on the active ones with no multiplier to release, which is a Farkas
+    certificate; or no subset passes the KKT test), the elastic problem
 
     $$\min_{z, s}\ \tfrac12 z^\top H z + c^\top z + \tfrac{w}{2}\lVert s \rVert^2
     \quad\text{s.t.}\quad Az - s \le b \qquad (w = \texttt{relax\_weight})$$
@@ -182,16 +187,23 @@ class ActiveSetQP(AbstractQPSolver):
     convex). Its active set comes from a finite Newton method (`elastic_newton`) and its solution
     from the same differentiable KKT solve with $M + I/w$; the status is `relaxed`,
     `multipliers` are $\lambda = w s$ and `violation` is $\max_i s_i$. The relaxation is never
-    used on a feasible QP, so there the solution is exact whatever $w$. If the Newton loop does
-    not converge within `max_relax_iter` steps the status is `max_iter`.
+    used on a feasible QP, so there the solution is exact whatever $w$ (and $\partial z/\partial
+    w = 0$). A selection or Newton loop that runs out of iterations gives status `max_iter`.
 
-    Cost: $\sum_{j \le \min(n,k)} \binom{k}{j}$ small solves per QP (163 for $n = 4$, $k = 8$).
-    Every output is finite, also in float32; the dtype of the result is that of the inputs.
+    Every output is finite, also in float32; the dtype of the result is that of the inputs. In
+    float32 a relaxed solution is accurate to about $\varepsilon\, w \lVert A\rVert^2 /
+    \lambda_{\min}(H)$ relative (the conditioning of the elastic problem).
 
     Attributes:
         relax_weight: $w > 0$, the weight of the squared row violations in the relaxation
             (traced: vmappable and differentiable).
+        method: `"dual"` or `"enumerate"` (static).
+        max_iter: Step budget of the dual method; `None` means $4k + 10$ (static).
         max_relax_iter: Iteration budget of the finite Newton method of the relaxation.
+
+    References:
+        D. Goldfarb, A. Idnani, "A numerically stable dual method for solving strictly convex
+        quadratic programs", Mathematical Programming 27, 1983.
     """
 
     relax_weight: Float[Array, ""] = eqx.field(converter=as_float, default=1e4)

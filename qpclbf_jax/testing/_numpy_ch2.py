@@ -94,3 +94,101 @@ def numpy_baseline_loop(
         vs.append(v)
     return {"xs": np.asarray(xs), "us": np.asarray(us), "v_opt": np.asarray(vs), "rmse": math.sqrt(sum_e2 / n),
             "rms_u": math.sqrt(sum_u2 / n), "peak_u": peak, "barrier_violation": violation}
+
+
+def _sigma_min(Z, mask):
+    H = sum((np.outer(z, z) for z, m in zip(Z, mask) if m), np.zeros((Z.shape[1], Z.shape[1])))
+    return math.sqrt(max(np.linalg.eigvalsh(H)[0], 0.0))
+
+
+def numpy_arclf_loop(
+    theta_true, b_true, *, theta0=(0.0, 0.0), b0=1.0, gamma=2.0, q=(1.0, 1.0), robust_gain=1.2, slack_weight=100.0,
+    u_max=3.0, eta_a=1.0, eta_b=1.0, capacity=5, threshold=0.1, amplitude=0.5, omega=1.0, x0=(0.0, 0.0),
+    t_final=1.0, dt=1e-3,
+):
+    """QP-ARCLF (spec §4.5) with one-sample-difference targets, one step at a time in NumPy.
+
+    The plant and θ̂ are integrated jointly by RK4 with u and the stack frozen over the interval.
+
+    Returns:
+        dict with `xs`, `thetas` (N+1, 2), `us`, `rmse`, `rms_u`, `count`.
+    """
+    P = care_double_integrator(*q)
+    D = np.diag([1.0 / gamma, 1.0])
+    P_gamma = D @ P @ D
+    alpha3 = min(q) / np.linalg.eigvalsh(P).max()
+    theta_true = np.asarray(theta_true, float)
+    Z = np.zeros((capacity, 2))
+    f_hat = np.zeros(capacity)
+    mask = np.zeros(capacity, bool)
+    last, has_last = np.zeros(2), False
+    pending = None
+    x, theta = np.array(x0, float), np.array(theta0, float)
+    n = int(round(t_final / dt))
+    xs, thetas, us = [x.copy()], [theta.copy()], []
+    sum_e2 = sum_u2 = 0.0
+
+    def phi_of(x):
+        return np.array([math.sin(x[0]), x[1] * abs(x[1])])
+
+    def reference(t):
+        return amplitude * math.sin(omega * t), amplitude * omega * math.cos(omega * t), -amplitude * omega**2 * math.sin(omega * t)
+
+    def joint_rhs(t, x, theta, u):
+        yd, yd1, _ = reference(t)
+        xi = np.array([yd - x[0], yd1 - x[1]])
+        phi = phi_of(x)
+        residuals = np.where(mask, Z @ theta - f_hat, 0.0)
+        dtheta = -eta_a * phi * (xi @ P_gamma @ np.array([0.0, 1.0])) - eta_b * Z.T @ residuals
+        dx = np.array([x[1], theta_true[0] * math.sin(x[0]) + theta_true[1] * x[1] * abs(x[1]) + b_true * u])
+        return dx, dtheta
+
+    for k in range(n):
+        t = k * dt
+        if pending is not None:  # commit the previous sample (spec §4.5 step 2)
+            phi_c, x2_prev, u_prev = pending
+            target = (x[1] - x2_prev) / dt - b0 * u_prev
+            norm = np.linalg.norm(phi_c)
+            novel = norm > 1e-9 and (not has_last or np.sum((phi_c - last) ** 2) / norm >= threshold)
+            if novel:
+                if not mask.all():
+                    j = int(np.argmin(mask))
+                    Z[j], f_hat[j], mask[j] = phi_c, target, True
+                    last, has_last = phi_c.copy(), True
+                else:
+                    old = _sigma_min(Z, mask)
+                    trials = []
+                    for j in range(capacity):
+                        Zj = Z.copy()
+                        Zj[j] = phi_c
+                        trials.append(_sigma_min(Zj, mask))
+                    j = int(np.argmax(trials))
+                    if trials[j] > old:
+                        Z[j], f_hat[j] = phi_c, target
+                        last = phi_c.copy()
+        yd, yd1, yd2 = reference(t)
+        xi = np.array([yd - x[0], yd1 - x[1]])
+        phi = phi_of(x)
+        v_ad = theta @ phi
+        V = xi @ P_gamma @ xi
+        LFV = xi @ (P_gamma @ np.array([[0.0, 1.0], [0.0, 0.0]]) + np.array([[0.0, 0.0], [1.0, 0.0]]) @ P_gamma) @ xi
+        LGV = 2.0 * xi @ P_gamma @ np.array([0.0, 1.0])
+        psi0 = LFV + alpha3 / gamma * V + robust_gain * abs(LGV)
+        v_unc = -slack_weight * LGV * psi0 / (1.0 + slack_weight * LGV**2) if psi0 > 0 and abs(LGV) >= 1e-12 else 0.0
+        u_s = yd2 - v_ad
+        v = min(max(v_unc, u_s - abs(b0) * u_max), u_s + abs(b0) * u_max)
+        u = (u_s - v) / b0
+        sum_e2 += xi[0] ** 2
+        sum_u2 += u**2
+        pending = (phi, x[1], u)
+        k1 = joint_rhs(t, x, theta, u)
+        k2 = joint_rhs(t + dt / 2, x + dt / 2 * k1[0], theta + dt / 2 * k1[1], u)
+        k3 = joint_rhs(t + dt / 2, x + dt / 2 * k2[0], theta + dt / 2 * k2[1], u)
+        k4 = joint_rhs(t + dt, x + dt * k3[0], theta + dt * k3[1], u)
+        x = x + dt / 6 * (k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0])
+        theta = theta + dt / 6 * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1])
+        xs.append(x.copy())
+        thetas.append(theta.copy())
+        us.append(u)
+    return {"xs": np.asarray(xs), "thetas": np.asarray(thetas), "us": np.asarray(us), "rmse": math.sqrt(sum_e2 / n),
+            "rms_u": math.sqrt(sum_u2 / n), "count": int(mask.sum())}

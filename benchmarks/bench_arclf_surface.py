@@ -1,0 +1,107 @@
+"""QP-ARCLF surface benchmark: the 121-point Δθ×Δb surface, 30 s at 1 kHz, as one vmapped call.
+
+Side by side in one run: the JAX surface (compile and run timed apart), the independent NumPy
+per-step loop of the same controller (`qpclbf_jax.testing.numpy_arclf_loop`, timed on a subset
+of cells and seconds and extrapolated — stated in the JSON), and the reverse-mode gradient of
+the surface-mean cost RMSEx + 0.1·RMSu with respect to (γ, K_r, η_a, η_b) against the forward run.
+
+    python benchmarks/bench_arclf_surface.py [--quick] [--out benchmarks/results/arclf_surface.json]
+"""
+
+import argparse
+import json
+import os
+import platform
+import time
+from pathlib import Path
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import equinox as eqx  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from qpclbf_jax.certificates import rapid_exponential_clf  # noqa: E402
+from qpclbf_jax.controllers import QPARCLF  # noqa: E402
+from qpclbf_jax.plants import InvertedPendulum  # noqa: E402
+from qpclbf_jax.sim import SinusoidReference, simulate  # noqa: E402
+from qpclbf_jax.testing import numpy_arclf_loop  # noqa: E402
+
+
+def build(t_final, dt, n):
+    grid = jnp.linspace(-0.5, 0.5, n)
+    dth, db = [a.reshape(-1) for a in jnp.meshgrid(grid, grid, indexing="ij")]
+    base = QPARCLF(reference=SinusoidReference(0.5, 1.0), model=InvertedPendulum(), clf=rapid_exponential_clf(jnp.eye(2), 2.0),
+                   robust_gain=1.2, slack_weight=100.0, u_max=3.0, eta_a=1.0, eta_b=1.0, theta0=jnp.array([1.0, -1.0]))
+    steps = int(round(t_final / dt))
+
+    def surface_cost(gains, dth, db, checkpoint=False):
+        controller = eqx.tree_at(lambda c: (c.clf.gamma, c.robust_gain, c.eta_a, c.eta_b), base, tuple(gains))
+
+        def cell(a, b):
+            m = simulate(InvertedPendulum().perturbed(a, b), controller, jnp.zeros(2), t_final=t_final, dt=dt,
+                         save_every=steps // 100 if steps % 100 == 0 else 1, checkpoint=checkpoint).metrics
+            return m.rmse[0] + 0.1 * m.rms_u[0]
+
+        return jnp.mean(jax.vmap(cell)(dth, db))
+
+    return surface_cost, (dth, db)
+
+
+def timed(fn, *args, repeats):
+    start = time.perf_counter()
+    compiled = fn.lower(*args).compile()
+    compile_s = time.perf_counter() - start
+    runs = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        jax.block_until_ready(compiled(*args))
+        runs.append(time.perf_counter() - start)
+    return compile_s, min(runs)
+
+
+def main():
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--out", default=str(Path(__file__).parent / "results" / "arclf_surface.json"))
+    args = parser.parse_args()
+    t_final, dt, n = (5.0, 1e-3, 5) if args.quick else (30.0, 1e-3, 11)
+    steps = n * n * int(round(t_final / dt))
+    # NumPy per-step loop of the same controller on a subset, extrapolated.
+    subset_s, picks = (0.5, 2) if args.quick else (2.0, 3)
+    grid = np.linspace(-0.5, 0.5, n)
+    start = time.perf_counter()
+    for a, b in [(grid[0], grid[0]), (grid[n // 2], grid[n // 2]), (grid[-1], grid[0])][:picks]:
+        numpy_arclf_loop(((1 + a), -(1 + a)), 1 + b, theta0=(1.0, -1.0), t_final=subset_s, dt=dt)
+    numpy_us = (time.perf_counter() - start) / (picks * subset_s / dt) * 1e6
+    numpy_full_s = numpy_us * 1e-6 * steps
+    surface_cost, (dth, db) = build(t_final, dt, n)
+    gains = jnp.array([2.0, 1.2, 1.0, 1.0])
+    forward = jax.jit(surface_cost)
+    backward = jax.jit(jax.grad(surface_cost))
+    f_compile, f_run = timed(forward, gains, dth, db, repeats=2)
+    b_compile, b_run = timed(backward, gains, dth, db, repeats=2)
+    report = {
+        "benchmark": "QP-ARCLF Δθ×Δb surface (difference targets, K_r = 1.2, θ̂(0) = θ_nom)",
+        "grid": f"{n}x{n}", "t_final": t_final, "dt": dt, "sim_steps": steps, "dtype": "float64",
+        "jax_forward": {"compile_s": f_compile, "run_s": f_run, "sim_steps_per_s": steps / f_run},
+        "numpy_per_step_loop": {"us_per_step": numpy_us, "extrapolated_full_surface_s": numpy_full_s,
+                                "note": f"timed on {picks} cells x {subset_s} s, extrapolated linearly"},
+        "speedup_vs_numpy_loop": numpy_full_s / f_run,
+        "reverse_mode_gradient": {"compile_s": b_compile, "run_s": b_run, "ratio_to_forward": b_run / f_run,
+                                  "wrt": "(gamma, K_r, eta_a, eta_b) of the surface-mean RMSEx + 0.1 RMSu"},
+        "environment": {"jax": jax.__version__, "device": str(jax.devices()[0]), "python": platform.python_version(),
+                        "cpu_count": os.cpu_count(), "date": time.strftime("%Y-%m-%d")},
+    }
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(report, indent=1))
+    print(f"forward: compile {f_compile:.1f} s, run {f_run:.3f} s, {steps / f_run:,.0f} sim-steps/s, "
+          f"{report['speedup_vs_numpy_loop']:.0f}x the NumPy per-step loop ({numpy_us:.1f} us/step)")
+    print(f"reverse-mode gradient: run {b_run:.3f} s = {b_run / f_run:.2f}x the forward run (compile {b_compile:.1f} s)")
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,454 @@
+"""Chapter 3 registrations: foot-leg and crane plants, QP-IRCLF and its baselines, Tables 3.1–3.2, the sweep.
+
+Runners:
+- `ch3_table`: every variant once under one condition (1–4); writes the Table 3.1/3.2 column next to the
+  thesis's numbers (`<name>_table.md`), the thesis-style figures and the claims.
+- `ch3_sweep`: uncertainty × push grid for every variant, one vmapped call each; which members fall.
+"""
+
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..controllers._qp_irclf import QPIRCLF, error_state_clf
+from ..controllers._qp_rclf_ch3 import AdaptiveQPRCLF, QPRCLF
+from ..estimators import KinematicKalmanFilter
+from ..laws._concurrent_learning import ConcurrentLearning
+from ..laws._robust_gain import AdaptiveRobustGain
+from ..plants._crane import OverheadCrane
+from ..plants._foot_leg import FootLeg
+from ..sim import GaussianNoise, RectangularPush, SumDisturbance, simulate
+from ._build import build_controller, build_disturbance, build_plant, build_reference, simulate_kwargs
+from ._claims import _claim, register_claims
+from ._registry import ControllerType, Field, PlantType, fail, register_controller, register_plant, register_runner
+
+# --------------------------------------------------------------------------------------------- plants
+_FOOT_LEG_FIELDS = {
+    "m_f": Field("number", 2.0, positive=True, doc="foot mass (kg)"),
+    "m_l": Field("number", 36.0, positive=True, doc="leg mass (kg)"),
+    "l_cm": Field("number", 0.5, positive=True, doc="ankle to leg CoM (m)"),
+    "delta": Field("number", 0.2, positive=True, doc="ankle to foot tip (m)"),
+    "k": Field("number", 5850.0, positive=True, doc="spring stiffness (N/m)"),
+    "I_l": Field("number", 3.0, positive=True, doc="leg inertia about its CoM"),
+    "I_f": Field("number", 3.0, positive=True, doc="foot inertia about the ankle"),
+    "c_g": Field("number", 400.0, nonnegative=True, doc="ground damping (N s/m)"),
+    "g": Field("number", 9.81, positive=True),
+    "parameter_scale": Field("number", 1.0, positive=True, doc="all parameters but g multiplied by this (nominal = true/(1+Δ))"),
+}
+_CRANE_FIELDS = {
+    "cart_mass": Field("number", 10.0, positive=True), "payload_mass": Field("number", 2.0, positive=True),
+    "length": Field("number", 1.0, positive=True), "g": Field("number", 9.81, positive=True),
+    "parameter_scale": Field("number", 1.0, positive=True, doc="masses and length multiplied by this"),
+}
+
+
+def _build_foot_leg(spec):
+    plant = FootLeg(**{k: spec[k] for k in _FOOT_LEG_FIELDS if k != "parameter_scale"})
+    return plant.scaled(spec["parameter_scale"]) if spec["parameter_scale"] != 1.0 else plant
+
+
+def _build_crane(spec):
+    plant = OverheadCrane(**{k: spec[k] for k in _CRANE_FIELDS if k != "parameter_scale"})
+    return plant.scaled(spec["parameter_scale"]) if spec["parameter_scale"] != 1.0 else plant
+
+
+register_plant("foot_leg", PlantType(fields=_FOOT_LEG_FIELDS, build=_build_foot_leg, state_dim=6,
+                                     perturb=lambda p, scale=1.0: p.scaled(scale), sweep_axes={"scale": 0.0}))
+register_plant("crane", PlantType(fields=_CRANE_FIELDS, build=_build_crane, state_dim=4,
+                                  perturb=lambda p, scale=1.0: p.scaled(scale), sweep_axes={"scale": 0.0}))
+
+# --------------------------------------------------------------------------------------------- controllers
+_COMMON = {
+    "Q": Field("spd", [[1.0, 0.0], [0.0, 1.0]], doc="CARE weight (2 n_a square)"),
+    "decay_rate": Field("number", 1.0, positive=True, doc="alpha_Q of (3.25)"),
+    "slack_weight": Field("number", 10.0, positive=True, doc="l_rclf of (3.41)"),
+    "bound_slack_weight": Field("number", 1.0, positive=True, doc="l_cont of (3.41)"),
+    "u_min": Field("vector", None, doc="lower input bound"),
+    "u_max": Field("vector", None, doc="upper input bound"),
+    "kf_jerk": Field("number", 100.0, positive=True, doc="white-jerk intensity q_j (spec §9 #14)"),
+    "kf_position_std": Field("number", 1e-4, positive=True), "kf_velocity_std": Field("number", 1e-3, positive=True),
+    "kf_lag": Field("int", 50, positive=True, doc="fixed-point smoother lag N_s"),
+}
+_LEARNING = {
+    "eta1": Field("vector", None, nonnegative=True, doc="eta_1 diagonal"),
+    "eta2": Field("vector", None, nonnegative=True, doc="eta_2 diagonal"),
+    "capacity": Field("int", 31, positive=True), "record_every": Field("int", 10, positive=True),
+    "record_threshold": Field("number", 0.1, positive=True, doc="relative novelty threshold"),
+}
+_GAIN = {"Kr0": Field("number", 1.0, positive=True), "Kr_init": Field("number", 1.0, nonnegative=True),
+         "Kr_max": Field("number", 3.0, positive=True), "Kr_nu": Field("number", 0.1, positive=True)}
+
+
+def _check(where, spec):
+    for name in ("u_min", "u_max"):
+        if spec[name] is None:
+            fail(f"{where}.{name}", "required (vector)")
+    if len(spec["u_min"]) != len(spec["u_max"]) or not all(a < b for a, b in zip(spec["u_min"], spec["u_max"])):
+        fail(f"{where}.u_max", f"expected u_min < u_max componentwise, got {spec['u_min']} and {spec['u_max']}")
+    if "Kr_init" in spec and spec["Kr_init"] > spec["Kr_max"]:
+        fail(f"{where}.Kr_init", f"expected Kr(0) <= Kr_max = {spec['Kr_max']} (3.36), got {spec['Kr_init']}")
+    for name in ("eta1", "eta2"):
+        if name in spec and spec[name] is None:
+            fail(f"{where}.{name}", "required (vector)")
+
+
+def _common(spec, model, reference):
+    na = model.num_active
+    return dict(reference=reference, model=model, clf=error_state_clf(jnp.asarray(spec["Q"]), spec["decay_rate"], na),
+                estimator=KinematicKalmanFilter(spec["sample_period"], spec["kf_jerk"], spec["kf_position_std"], spec["kf_velocity_std"],
+                                                lag=spec["kf_lag"]),
+                u_min=jnp.asarray(spec["u_min"]), u_max=jnp.asarray(spec["u_max"]), slack_weight=spec["slack_weight"],
+                bound_slack_weight=spec["bound_slack_weight"], dt=spec["sample_period"])
+
+
+def _learning(spec):
+    return dict(learning=ConcurrentLearning(jnp.asarray(spec["eta1"]), jnp.asarray(spec["eta2"])), capacity=spec["capacity"],
+                record_every=spec["record_every"], record_threshold=spec["record_threshold"])
+
+
+register_controller("qp_irclf", ControllerType(
+    fields={**_COMMON, **_LEARNING, **_GAIN}, check=_check,
+    build=lambda spec, model, reference: QPIRCLF(**_common(spec, model, reference), **_learning(spec),
+                                                 robust_gain=AdaptiveRobustGain(spec["Kr0"], spec["Kr_init"], spec["Kr_max"], spec["Kr_nu"])),
+))
+register_controller("adaptive_qp_rclf", ControllerType(
+    fields={**_COMMON, **_LEARNING, "robust_gain": Field("number", 1.0, nonnegative=True)}, check=_check,
+    build=lambda spec, model, reference: AdaptiveQPRCLF(**_common(spec, model, reference), **_learning(spec),
+                                                        robust_gain=spec["robust_gain"]),
+))
+register_controller("qp_rclf", ControllerType(
+    fields={**_COMMON, "robust_gain": Field("number", 1.0, nonnegative=True)}, check=_check,
+    build=lambda spec, model, reference: QPRCLF(**_common(spec, model, reference), robust_gain=spec["robust_gain"]),
+))
+
+
+# --------------------------------------------------------------------------------------------- analysis
+def measurement_noise(plant, position_std=1e-4, velocity_std=1e-3, dt=1e-3, seed=0):
+    """White noise on $[q, \\dot q]$ (spec §9 #14, #28)."""
+    n = plant.num_dof
+    return GaussianNoise(jax.random.PRNGKey(seed), jnp.asarray([position_std] * n + [velocity_std] * n), dt)
+
+
+def true_xi(plant, b0, xs, us):
+    r"""$\xi = \Psi\Upsilon$ with the true accelerations (no disturbance) and parameters, at each saved sample."""
+    n = plant.num_dof
+    upsilon = plant.augmented_parameters(b0)
+
+    def one(x, u):
+        q, qd = x[:n], x[n:]
+        qdd = plant.accelerations(q, qd, u, jnp.zeros((n,), x.dtype))
+        return plant.augmented_regressor(q, qd, qdd, u) @ upsilon
+
+    return jax.vmap(one)(xs, us)
+
+
+def run_metrics(plant, model, traj, kind: str, fall_after: float = 0.5) -> dict:
+    """The Table 3.1/3.2 rows of one run (spec §7.1 Metrics); jittable (used inside the vmapped sweep)."""
+    m = traj.metrics
+    n = plant.num_dof
+    xs, us, ts = traj.xs, traj.us, traj.ts
+    out = {"RMSEt": m.rmse[0] + m.rmse_rate[0], "umax": m.peak_u[0], "RMSu": m.rms_u[0], "diverged": traj.diverged}
+    b0 = model.control_map(jnp.zeros((n,), xs.dtype))
+    xi = true_xi(plant, b0, xs, us)
+    xi_hat = traj.discrete_states.v_ad
+    out["RMSExi"] = jnp.sqrt(jnp.mean(jnp.sum((xi - xi_hat) ** 2, axis=-1))) if kind != "none" else jnp.nan
+    if isinstance(plant, FootLeg):
+        F = jax.vmap(plant.spring_forces)(xs[:, :n], xs[:, n:])
+        late = (ts > fall_after)[:, None]
+        out.update(Fsr_max=F[:, 0].max(), Fsl_max=F[:, 1].max(), Fsr_min=F[:, 0].min(), Fsl_min=F[:, 1].min(),
+                   Fsr_min_late=jnp.where(late[:, 0], F[:, 0], jnp.inf).min(),
+                   Fsl_min_late=jnp.where(late[:, 0], F[:, 1], jnp.inf).min())
+        out["fell"] = jnp.minimum(out["Fsr_min_late"], out["Fsl_min_late"]) < 0
+    else:
+        out["theta_max"] = jnp.abs(xs[:, 0]).max()
+    return out
+
+
+_KIND = {"qp_irclf": "augmented", "adaptive_qp_rclf": "physical", "qp_rclf": "none"}
+
+
+def _noise(scenario, plant):
+    exp = scenario.experiment
+    if not exp.get("measurement_noise", True):
+        return None
+    return measurement_noise(plant, exp.get("noise_position_std", 1e-4), exp.get("noise_velocity_std", 1e-3),
+                             scenario.simulation["dt"], exp.get("noise_seed", 0))
+
+
+TABLE_ROWS = {"foot_leg": ["RMSEt", "umax", "RMSu", "Fsr_max", "Fsl_max", "Fsr_min", "Fsl_min", "Fsr_min_late", "Fsl_min_late", "RMSExi"],
+              "crane": ["RMSEt", "umax", "RMSu", "RMSExi", "theta_max"]}
+
+
+def format_ch3_table(scenario, results) -> str:
+    """Markdown table: ours next to the thesis's (`[thesis.table]`: row -> [proposed, adaptive, baseline])."""
+    rows = TABLE_ROWS[scenario.plant["type"]]
+    thesis = scenario.thesis.get("table", {})
+    labels = list(results)
+    head = "| metric | " + " | ".join(f"{lbl} (ours / thesis)" for lbl in labels) + " |"
+    lines = [f"### {scenario.title} ({scenario.figure})", "", head, "|" + "---|" * (len(labels) + 1)]
+    for row in rows:
+        cells = []
+        for i, lbl in enumerate(labels):
+            ours = float(results[lbl][row])
+            th = thesis.get(row, [None] * len(labels))[i] if row in thesis else None
+            cells.append(f"{ours:.4g} / {'-' if th is None else th}")
+        lines.append(f"| {row} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+@register_runner("ch3_table")
+def run_table(scenario, out_dir: Path, progress):
+    """Every variant once under one condition; Table 3.1/3.2 column, figures (Figs. 3.3–3.4, 3.6)."""
+    plant, model = build_plant(scenario.plant), build_plant(scenario.model)
+    reference = build_reference(scenario.reference)
+    disturbance = build_disturbance(scenario.disturbances)
+    kwargs = simulate_kwargs(scenario.simulation)
+    x0 = jnp.asarray(scenario.simulation["x0"])
+    noise = _noise(scenario, plant)
+    results, trajectories, timings = {}, {}, {}
+    for i, variant in enumerate(scenario.variants):
+        controller = build_controller(variant, model, reference, scenario.simulation["dt"])
+        progress(f"variant {i + 1}/{len(scenario.variants)} '{variant['label']}': simulating (compiling first)...")
+        start = time.perf_counter()
+        traj = simulate(plant, controller, x0, disturbance=disturbance, measurement_noise=noise, **kwargs)
+        jax.block_until_ready(traj)
+        timings[variant["label"]] = {"seconds_including_compile": time.perf_counter() - start}
+        metrics = jax.tree_util.tree_map(np.asarray, run_metrics(plant, model, traj, _KIND[variant["type"]],
+                                                                 scenario.experiment.get("fall_after", 0.5)))
+        std = {f: np.asarray(getattr(traj.metrics, f)).reshape(-1)[0] for f in
+               ("rmse", "rmse_rate", "rms_u", "peak_u", "barrier_violation", "relaxed_fraction", "saturation_fraction")}
+        final = traj.final_controller_state[1]
+        results[variant["label"]] = {**std, **metrics, "estimate_final": np.asarray(final.estimate),
+                                     "Kr_final": float(final.robust_gain), "Kr_max_reached": float(np.max(traj.discrete_states.robust_gain)),
+                                     "stack_count": int(final.stack.count), "stack_sigma_min": float(final.stack.sigma_min())}
+        trajectories[variant["label"]] = traj
+        progress(f"  done in {timings[variant['label']]['seconds_including_compile']:.1f} s")
+    figures = plot_ch3(scenario, plant, model, reference, trajectories, out_dir)
+    table = format_ch3_table(scenario, results)
+    (out_dir / f"{scenario.name}_table.md").write_text(table + "\n")
+    progress("\n" + table)
+    upsilon = np.asarray(plant.augmented_parameters(model.control_map(jnp.zeros((plant.num_dof,)))))
+    return {"results": results, "timings": timings, "figures": [*figures, f"{scenario.name}_table.md"],
+            "true_upsilon": upsilon, "loop_gain": float(plant.loop_gain(jnp.zeros((plant.num_dof,)))[0, 0])}
+
+
+def plot_ch3(scenario, plant, model, reference, trajectories, out_dir: Path) -> list[str]:
+    """Thesis-style figures: Fig. 3.3 / 3.6 (states, quasi-static trajectories, phase portrait, torque) and
+    Fig. 3.4 (K_r with its bound (3.36), ξ vs ξ̂)."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    n, l = plant.num_dof, plant.num_passive
+    foot = isinstance(plant, FootLeg)
+    fig, axs = plt.subplots(3, 2, figsize=(12, 10))
+    axs = axs.ravel()
+    ts0 = np.asarray(next(iter(trajectories.values())).ts)
+    ref = np.asarray(jax.vmap(lambda t: reference.value(t))(jnp.asarray(ts0)))[:, 0]
+    if foot:
+        y_e, th_e, _, _ = plant.quasi_static_equilibrium(jnp.asarray(ref))
+        axs[0].plot(ts0, np.asarray(th_e), "k--", lw=1, label="θ quasi-static")
+        axs[0].axhline(float(y_e[0]), color="gray", ls="--", lw=1, label="y quasi-static")
+    axs[1].plot(ts0, ref, "k--", lw=1, label="reference")
+    b0 = model.control_map(jnp.zeros((n,)))
+    for label, traj in trajectories.items():
+        ts, xs, us = np.asarray(traj.ts), np.asarray(traj.xs), np.asarray(traj.us)
+        for j in range(l):
+            axs[0].plot(ts, xs[:, j], lw=0.8, label=f"{label}: q_u[{j}]")
+        axs[1].plot(ts, xs[:, l], lw=0.8, label=label)
+        axs[2].plot(xs[:, l], xs[:, n + l], lw=0.5, label=label)
+        axs[3].plot(ts, us[:, 0], lw=0.5, label=label)
+        ds = traj.discrete_states
+        axs[4].plot(ts, np.asarray(ds.robust_gain), label=label)
+        if not np.allclose(np.asarray(ds.v_ad), 0.0):
+            xi = np.asarray(true_xi(plant, b0, traj.xs, traj.us))[:, 0]
+            axs[5].plot(ts, xi, "k", lw=0.5)
+            axs[5].plot(ts, np.asarray(ds.v_ad)[:, 0], lw=0.5, label=f"{label}: ξ̂ (v_ad)")
+    for v in scenario.variants:
+        if v["type"] == "qp_irclf":
+            axs[4].axhline(v["Kr_max"] * np.sqrt(1 + v["Kr_nu"]), color="r", ls=":", label="Kr_max sqrt(1+ν)")
+        axs[3].axhline(v["u_max"][0], color="r", ls=":", lw=0.8)
+        axs[3].axhline(v["u_min"][0], color="r", ls=":", lw=0.8)
+    titles = ["passive states" + (" (y, θ) and quasi-static" if foot else " (θ)"), "active coordinate vs reference",
+              "phase portrait (q_a, q̇_a)", "input u", "robust gain K_r", "ξ (black) vs ξ̂"]
+    for ax, title in zip(axs, titles):
+        ax.set_title(title, fontsize=10)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=6, loc="upper right")
+    fig.suptitle(f"{scenario.title} ({scenario.figure})")
+    fig.tight_layout()
+    path = out_dir / f"{scenario.name}_trajectories.png"
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    names = [path.name]
+    if foot:
+        fig, ax = plt.subplots(figsize=(9, 4))
+        for label, traj in trajectories.items():
+            xs = traj.xs
+            F = np.asarray(jax.vmap(plant.spring_forces)(xs[:, :n], xs[:, n:]))
+            ax.plot(np.asarray(traj.ts), F[:, 0], lw=0.6, label=f"{label}: F_sr")
+            ax.plot(np.asarray(traj.ts), F[:, 1], lw=0.6, ls="--", label=f"{label}: F_sl")
+        ax.axhline(0.0, color="r", lw=1)
+        ax.set_xlabel("t (s)")
+        ax.set_ylabel("spring force (N); < 0 = fall")
+        ax.legend(fontsize=6)
+        fig.tight_layout()
+        path = out_dir / f"{scenario.name}_forces.png"
+        fig.savefig(path, dpi=100)
+        plt.close(fig)
+        names.append(path.name)
+    return names
+
+
+# --------------------------------------------------------------------------------------------- sweep
+def sweep_members(plant, controller, x0, reference_model, uncertainties, pushes, *, t_final, dt, push_start=(30.0, 60.0),
+                  push_duration=0.1, noise=None, save_every=10, kind="augmented"):
+    """Outcomes over the uncertainty × push grid, one vmapped call (flattened members).
+
+    Member $(\\Delta, P)$: the plant is fixed (true values); the controller's model is `reference_model.scaled(1/(1+Δ))`;
+    pushes $+P$ and $-P$ N·m on the active coordinate at `push_start` (spec §9 #11).
+    """
+    n, l = plant.num_dof, plant.num_passive
+    D, P = jnp.meshgrid(jnp.asarray(uncertainties), jnp.asarray(pushes), indexing="ij")
+
+    def member(delta, push):
+        model = reference_model.scaled(1.0 / (1.0 + delta))
+        ctrl = jax.tree_util.tree_map(lambda a: a, controller)
+        ctrl = _replace_model(ctrl, model)
+        mag = jnp.zeros((n,)).at[l].set(push)
+        dist = SumDisturbance((RectangularPush(mag, push_start[0], push_duration), RectangularPush(-mag, push_start[1], push_duration)))
+        traj = simulate(plant, ctrl, x0, t_final=t_final, dt=dt, disturbance=dist, measurement_noise=noise, save_every=save_every)
+        return run_metrics(plant, model, traj, kind)
+
+    out = jax.jit(jax.vmap(member))(D.reshape(-1), P.reshape(-1))
+    return jax.tree_util.tree_map(lambda a: a.reshape(D.shape), out)
+
+
+def _replace_model(controller, model):
+    import equinox as eqx
+
+    return eqx.tree_at(lambda c: c.model, controller, model)
+
+
+@register_runner("ch3_sweep")
+def run_sweep(scenario, out_dir: Path, progress):
+    """Uncertainty (0–100 %) × push magnitude for every variant: where each one makes the foot-leg fall."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    exp = scenario.experiment
+    plant = build_plant(scenario.plant)
+    reference = build_reference(scenario.reference)
+    unc = np.asarray(exp.get("uncertainty", np.linspace(0.0, 1.0, 11).tolist()), float)
+    pushes = np.asarray(exp.get("push", np.linspace(0.0, 60.0, 10).tolist()), float)
+    sim = scenario.simulation
+    x0 = jnp.asarray(sim["x0"])
+    noise = _noise(scenario, plant)
+    results, timings = {}, {}
+    for variant in scenario.variants:
+        controller = build_controller(variant, plant, reference, sim["dt"])
+        size = unc.size * pushes.size
+        progress(f"'{variant['label']}': {size} members x {round(sim['t_final'] / sim['dt'])} steps, one vmapped call...")
+        start = time.perf_counter()
+        out = sweep_members(plant, controller, x0, plant, unc, pushes, t_final=sim["t_final"], dt=sim["dt"],
+                            push_duration=exp.get("push_duration", 0.1), noise=noise, save_every=sim["save_every"],
+                            kind=_KIND[variant["type"]])
+        out = jax.tree_util.tree_map(np.asarray, out)
+        elapsed = time.perf_counter() - start
+        steps = size * round(sim["t_final"] / sim["dt"])
+        timings[variant["label"]] = {"seconds_including_compile": elapsed, "sim_steps_per_second": steps / elapsed}
+        results[variant["label"]] = out
+        progress(f"  {elapsed:.1f} s; {int(out['fell'].sum())} of {size} members fall")
+    fig, axs = plt.subplots(1, len(results), figsize=(5 * len(results), 4), squeeze=False)
+    for ax, (label, out) in zip(axs[0], results.items()):
+        fmin = np.minimum(out["Fsr_min_late"], out["Fsl_min_late"])
+        im = ax.pcolormesh(pushes, 100 * unc, fmin, cmap="RdYlGn", vmin=-150, vmax=150, shading="nearest")
+        ax.contour(pushes, 100 * unc, fmin, levels=[0.0], colors="k")
+        ax.set_title(f"{label}: min spring force (N)")
+        ax.set_xlabel("push magnitude (N·m)")
+        ax.set_ylabel("uncertainty (%)")
+    fig.colorbar(im, ax=axs[0].tolist())
+    path = out_dir / f"{scenario.name}_falls.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return {"axes": {"uncertainty": unc.tolist(), "push": pushes.tolist()}, "results": results, "timings": timings,
+            "figures": [path.name]}
+
+
+# --------------------------------------------------------------------------------------------- claims
+def _labels(scenario):
+    by_type = {}
+    for v in scenario.variants:
+        by_type.setdefault(v["type"], v["label"])
+    return by_type.get("qp_irclf"), by_type.get("adaptive_qp_rclf"), by_type.get("qp_rclf")
+
+
+def _best_claims(scenario, output, tag):
+    prop, adap, base = _labels(scenario)
+    res = output["results"]
+    claims = []
+    for key, name in (("RMSEt", "tracking RMSEt"), ("umax", "peak torque umax"), ("RMSu", "RMS torque RMSu")):
+        ours = {lbl: float(res[lbl][key]) for lbl in (prop, adap, base)}
+        held = ours[prop] < min(ours[adap], ours[base])
+        claims.append(_claim(f"{tag}: the proposed QP-IRCLF is best on {name}", held,
+                             ", ".join(f"{k} {v:.4g}" for k, v in ours.items())))
+    xi_p, xi_a = float(res[prop]["RMSExi"]), float(res[adap]["RMSExi"])
+    claims.append(_claim(f"{tag}: the proposed controller estimates the augmented dynamics better (RMSEξ) than the adaptive QP-RCLF",
+                         xi_p < xi_a, f"{xi_p:.4g} vs {xi_a:.4g} ({100 * (1 - xi_p / xi_a):.0f} % better)"))
+    return claims
+
+
+def _fall_claims(scenario, output, tag, falls):
+    res = output["results"]
+    claims = []
+    for lbl, expected in zip(_labels(scenario), falls):
+        fmin = min(float(res[lbl]["Fsr_min_late"]), float(res[lbl]["Fsl_min_late"]))
+        fell = fmin < 0
+        claims.append(_claim(f"{tag}: '{lbl}' {'falls' if expected else 'does not fall'} (min spring force over t > 0.5 s "
+                             f"{'<' if expected else '>='} 0), as in Table 3.1", fell == expected, f"min F = {fmin:.1f} N"))
+    return claims
+
+
+def _gain_claims(scenario, output, tag):
+    prop = _labels(scenario)[0]
+    v = next(v for v in scenario.variants if v["label"] == prop)
+    bound = v["Kr_max"] * np.sqrt(1 + v["Kr_nu"])
+    kmax = output["results"][prop]["Kr_max_reached"]
+    return [_claim(f"{tag}: K_r(t) <= Kr_max sqrt(1+nu) = {bound:.4f} (3.36)", kmax <= bound, f"max K_r = {kmax:.4f}")]
+
+
+@register_claims("ch3-c1-foot-leg")
+def _c1(scenario, output):
+    return (_best_claims(scenario, output, "Condition 1") + _fall_claims(scenario, output, "Condition 1", (False, False, True))
+            + _gain_claims(scenario, output, "Condition 1"))
+
+
+@register_claims("ch3-c2-foot-leg-push")
+def _c2(scenario, output):
+    return (_best_claims(scenario, output, "Condition 2") + _fall_claims(scenario, output, "Condition 2", (False, True, True))
+            + _gain_claims(scenario, output, "Condition 2"))
+
+
+@register_claims("ch3-c3-crane")
+def _c3(scenario, output):
+    return _best_claims(scenario, output, "Condition 3") + _gain_claims(scenario, output, "Condition 3")
+
+
+@register_claims("ch3-c4-crane-push")
+def _c4(scenario, output):
+    return _best_claims(scenario, output, "Condition 4") + _gain_claims(scenario, output, "Condition 4")
+
+
+@register_claims("ch3-sweep-foot-leg")
+def _sweep_claims(scenario, output):
+    prop, adap, base = _labels(scenario)
+    res = output["results"]
+    f = {lbl: float(np.mean(res[lbl]["fell"])) for lbl in (prop, adap, base)}
+    return [_claim("sweep: the proposed controller falls in the fewest members", f[prop] <= min(f[adap], f[base]),
+                   ", ".join(f"{k}: {100 * v:.0f} % fall" for k, v in f.items()))]

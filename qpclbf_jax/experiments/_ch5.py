@@ -1,0 +1,404 @@
+"""Chapter 5 registrations: the mass-damper and the underwater vehicle, the FCL QP-CLBF (5.39),
+the smoother-CL baseline (Remark 33), the case runner (Figs. 5.1–5.4) and the sweep runner.
+"""
+
+import dataclasses
+import time
+from pathlib import Path
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..certificates import quadratic_clf
+from ..controllers._cl_qp_clbf_ch5 import SmootherCLQPCLBF
+from ..controllers._fcl_qp_clbf import FCLQPCLBF, estimates_from_theta, lyapunov_w, theorem7_rate, theta_from_estimates
+from ..estimators import KinematicKalmanFilter
+from ..laws._filtered_cl import FilteredConcurrentLearning, adaptation_gain
+from ..plants._mass_damper import MassDamper
+from ..plants._underwater_vehicle import UnderwaterVehicle
+from ..sim import GaussianNoise, simulate
+from ._build import build_plant, build_reference, simulate_kwargs
+from ._claims import _claim, register_claims
+from ._registry import ControllerType, Field, PlantType, fail, register_controller, register_plant, register_runner
+
+register_plant("mass_damper", PlantType(
+    fields={"mass": Field("number", 7.0, positive=True, doc="m (kg), Table 5.1"),
+            "f0": Field("number", 0.1, positive=True, doc="f0 (N)"),
+            "f1": Field("number", 5.0, positive=True, doc="f1 (N s/m)"),
+            "f2": Field("number", 0.25, positive=True, doc="f2 (N s^2/m^2)")},
+    build=lambda s: MassDamper(mass=s["mass"], f0=s["f0"], f1=s["f1"], f2=s["f2"]),
+    state_dim=1,
+))
+register_plant("underwater_vehicle", PlantType(
+    fields={"mass": Field("number", 7.0, positive=True, doc="m (kg), Table 5.1"),
+            "drag": Field("number", 3.0, positive=True, doc="drag c (N s^2/m^2)")},
+    build=lambda s: UnderwaterVehicle(mass=s["mass"], drag=s["drag"]),
+    state_dim=2,
+))
+
+CH5_FIELDS = {
+    "Q": Field("spd", None, doc="CARE weight (n x n); default I_n"),
+    "eta": Field("number", 1.0, positive=True, doc="CLF rate eta of (5.18)"),
+    "adaptation_gain": Field("number", 1.0, positive=True, doc="Gamma = gain * I"),
+    "filter_constant": Field("number", 2.0, positive=True, doc="c_f of c_f/(s + c_f)"),
+    "capacity": Field("int", 10, positive=True, doc="history-stack size m"),
+    "threshold": Field("number", 0.05, nonnegative=True, doc="epsilon_p of (5.37)"),
+    "u_max": Field("number", 20.0, positive=True, doc="input bound (N)"),
+    "barrier_lower": Field("number", -0.7),
+    "barrier_upper": Field("number", 0.7),
+    "barrier_gains": Field("vector", None, positive=True, doc="K of (5.25), length n"),
+    "enforce_barriers": Field("bool", False, doc="add the eZCBF rows (Cases 2, 4)"),
+    "a0": Field("vector", None, doc="initial physical estimate a(0)"),
+    "b0": Field("number", 1.0, nonzero=True, doc="initial physical estimate b(0)"),
+    "clf_relaxation": Field("string", "limit", choices=("limit", "slack"), doc="l -> inf clip, or a finite slack weight"),
+    "slack_weight": Field("number", 1e6, positive=True, doc="l when clf_relaxation = 'slack'"),
+    "noise_std": Field("vector", [], nonnegative=True, doc="sensor noise std per state (empty: none)"),
+    "noise_seed": Field("int", 0, nonnegative=True),
+    "noise_period": Field("number", 1e-3, positive=True, doc="noise hold period (the control period)"),
+    "record_period": Field("number", 0.0, nonnegative=True, doc="offer stack candidates every this many s (0: every sample)"),
+}
+CL_FIELDS = {**{k: v for k, v in CH5_FIELDS.items() if k not in ("filter_constant", "record_period")},
+             "smoother_dt": Field("number", 1e-3, positive=True, doc="smoother sample period = dt"),
+             "smoother_lag": Field("int", 20, positive=True, doc="fixed-point smoother look-ahead L"),
+             "smoother_jerk": Field("number", 10.0, positive=True, doc="white-jerk intensity q_j")}
+
+
+def _check_ch5(where, spec):
+    if spec["a0"] is None:
+        fail(f"{where}.a0", "required (vector): the initial physical estimate a(0)")
+    if not spec["barrier_upper"] > spec["barrier_lower"]:
+        fail(f"{where}.barrier_upper", f"expected > barrier_lower = {spec['barrier_lower']}, got {spec['barrier_upper']}")
+
+
+def _common(spec, model, reference, law_kwargs):
+    n = model.order
+    r = model.regressor(jnp.zeros((n,))).shape[0]
+    if len(spec["a0"]) != r:
+        fail("controller.a0", f"expected {r} numbers for this plant's basis, got {len(spec['a0'])}")
+    Q = jnp.eye(n) if spec["Q"] is None else jnp.asarray(spec["Q"])
+    if Q.shape != (n, n):
+        fail("controller.Q", f"expected a {n}x{n} matrix for this plant, got {Q.shape}")
+    gains = spec["barrier_gains"] or ([10.0] if n == 1 else [10.0, 25.0][:n] if n == 2 else None)
+    if gains is None or len(gains) != n:
+        fail("controller.barrier_gains", f"expected {n} gains (relative degree n)")
+    noise = None
+    if spec["noise_std"]:
+        if len(spec["noise_std"]) != n:
+            fail("controller.noise_std", f"expected {n} numbers (one per state), got {len(spec['noise_std'])}")
+        noise = GaussianNoise(jax.random.PRNGKey(spec["noise_seed"]), jnp.asarray(spec["noise_std"]), spec["noise_period"])
+    law = FilteredConcurrentLearning(gamma=adaptation_gain(spec["adaptation_gain"], r + 1), threshold=spec["threshold"],
+                                     capacity=spec["capacity"], **law_kwargs)
+    return dict(reference=reference, model=model, clf=quadratic_clf(Q, spec["eta"]), law=law,
+                theta0=theta_from_estimates(jnp.asarray(spec["a0"]), spec["b0"]), u_max=spec["u_max"],
+                slack_weight=float("inf") if spec["clf_relaxation"] == "limit" else spec["slack_weight"],
+                barrier_lower=spec["barrier_lower"], barrier_upper=spec["barrier_upper"],
+                barrier_gains=jnp.asarray(gains), enforce_barriers=spec["enforce_barriers"], measurement_noise=noise)
+
+
+def build_fcl(spec, model, reference):
+    """`FCLQPCLBF` from a validated `[controller]` table."""
+    return FCLQPCLBF(**_common(spec, model, reference, {"filter_constant": spec["filter_constant"]}),
+                     record_period=spec["record_period"])
+
+
+def build_cl(spec, model, reference):
+    """`SmootherCLQPCLBF` from a validated `[controller]` table."""
+    std = spec["noise_std"] or [1e-3, 1e-3]
+    smoother = KinematicKalmanFilter(dt=spec["smoother_dt"], jerk_intensity=spec["smoother_jerk"],
+                                     position_std=max(std[0], 1e-3), velocity_std=max(std[-1], 1e-3), lag=spec["smoother_lag"])
+    return SmootherCLQPCLBF(**_common(spec, model, reference, {}), smoother=smoother)
+
+
+register_controller("fcl_qp_clbf", ControllerType(fields=CH5_FIELDS, build=build_fcl, check=_check_ch5))
+register_controller("cl_qp_clbf", ControllerType(fields=CL_FIELDS, build=build_cl, check=_check_ch5))
+
+
+def _metrics_to_numpy(metrics):
+    out = {}
+    for f in dataclasses.fields(metrics):
+        value = np.asarray(getattr(metrics, f.name))
+        out[f.name] = value.reshape(-1)[0] if value.size == 1 else value
+    return out
+
+
+# --- analysis ----------------------------------------------------------------------------------
+def settle_time(ts, values, tol):
+    """First saved time after which `values` stays below `tol` (nan if it never does)."""
+    values = np.asarray(values)
+    above = np.nonzero(~(values < tol))[0]
+    if above.size == 0:
+        return float(ts[0])
+    if above[-1] + 1 >= len(ts):
+        return float("nan")
+    return float(ts[above[-1] + 1])
+
+
+def analyse_case(plant, controller, traj):
+    """The §10.3 metrics of one run, plus the Theorem 7 checks (W, log-W rate, beta)."""
+    ts = np.asarray(traj.ts)
+    cont = traj.controller_states
+    theta_hat = np.asarray(cont.theta_hat if hasattr(cont, "theta_hat") else cont)
+    theta = np.asarray(plant.theta)
+    a_hat, b_hat = (np.asarray(v) for v in estimates_from_theta(theta_hat))
+    a_err = np.max(np.abs(a_hat - np.asarray(plant.a)), axis=1)
+    b_err = np.abs(b_hat - float(plant.b))
+    rel = np.linalg.norm(theta_hat - theta, axis=1) / np.linalg.norm(theta)
+    W, W_dot = (np.asarray(v) for v in lyapunov_w(plant, controller, traj))
+    stacks = traj.discrete_states if hasattr(traj.discrete_states, "mask") else traj.discrete_states.stack
+    ranks = np.asarray(jax.vmap(lambda s: s.rank())(stacks))
+    p = theta.shape[0]
+    full = np.nonzero(ranks >= p)[0]
+    t_rank = float(ts[full[0]]) if full.size else float("nan")
+    final_stack = jax.tree_util.tree_map(lambda leaf: leaf[-1], stacks)
+    beta = float(theorem7_rate(plant, controller, final_stack))
+    # Exponential rate of W from a least-squares fit of log W over [t_rank, T] (where W > 1e-14).
+    sel = (ts >= (t_rank if np.isfinite(t_rank) else ts[-1])) & (W > 1e-14)
+    rate = float(-np.polyfit(ts[sel], np.log(W[sel]), 1)[0]) if sel.sum() > 2 else float("nan")
+    xs, us = np.asarray(traj.xs), np.asarray(traj.us)
+    err = np.max(np.stack([a_err, b_err]), axis=0)
+    h = np.asarray(traj.diagnostics.barrier)
+    dW = np.diff(W)
+    return {
+        "param_error_final": float(rel[-1]), "a_error_final": float(a_err[-1]), "b_error_final": float(b_err[-1]),
+        "theta_hat_final": theta_hat[-1].tolist(), "a_hat_final": a_hat[-1].tolist(), "b_hat_final": float(b_hat[-1]),
+        "time_rel_error_below_1pct": settle_time(ts, rel, 0.01),
+        "time_ab_error_below_1e-3": settle_time(ts, err, 1e-3),
+        "W0": float(W[0]), "W_final": float(W[-1]), "max_W_increase": float(dW.max()),
+        "max_W_increase_relative": float(np.max(dW / np.maximum(W[:-1], 1e-300))),
+        "max_W_dot": float(W_dot.max()), "log_W_rate": rate, "beta_theorem7_final_stack": beta,
+        "time_full_rank": t_rank, "max_abs_u": float(np.abs(us).max()),
+        "min_h": h.min(axis=0).tolist() if h.size else [],
+        "tracking_rms": float(np.sqrt(np.mean(np.asarray(traj.diagnostics.tracking_error) ** 2))),
+        "tracking_rms_last_10s": float(np.sqrt(np.mean(np.asarray(traj.diagnostics.tracking_error)[ts >= ts[-1] - 10] ** 2))),
+        "_series": {"ts": ts, "xs": xs, "us": us, "v_opt": np.asarray(traj.diagnostics.v_opt)[:, 0], "W": W, "W_dot": W_dot,
+                    "a_hat": a_hat, "b_hat": b_hat, "h": h, "rel": rel},
+    }
+
+
+def plot_case(scenario, plant, reference, series: dict, path):
+    """Figures like 5.1–5.4: tracking, a-hat and b-hat with true values, u and v_opt, W and W-dot, h1 and h2."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    n_rows = 5
+    fig, axs = plt.subplots(n_rows, 1, figsize=(9, 14), sharex=True)
+    first = next(iter(series.values()))
+    ts = first["ts"]
+    x_d = np.asarray(jax.vmap(lambda t: reference.value(t)[0])(jnp.asarray(ts)))
+    axs[0].plot(ts, x_d, "k--", label="$x_d$")
+    a_true, b_true = np.asarray(plant.a), float(plant.b)
+    for j, a in enumerate(a_true):
+        axs[1].axhline(a, color=f"C{j}", ls=":", lw=0.8)
+    axs[1].axhline(b_true, color="k", ls=":", lw=0.8)
+    for label, s in series.items():
+        axs[0].plot(ts, s["xs"][:, 0], label=f"x ({label})")
+        for j in range(s["a_hat"].shape[1]):
+            axs[1].plot(ts, s["a_hat"][:, j], color=f"C{j}", label=f"$\\hat a_{j + 1}$ ({label})")
+        axs[1].plot(ts, s["b_hat"], "k", label=f"$\\hat b$ ({label})")
+        axs[2].plot(ts, s["us"][:, 0], label=f"u ({label})")
+        axs[2].plot(ts, s["v_opt"], lw=0.8, label=f"$v_{{opt}}$ ({label})")
+        axs[3].semilogy(ts, np.maximum(s["W"], 1e-16), label=f"W ({label})")
+        axs[3].semilogy(ts, np.maximum(-s["W_dot"], 1e-16), ls="--", label=f"$-\\dot W$ ({label})")
+        if s["h"].size:
+            axs[4].plot(ts, s["h"][:, 0], label=f"$h_1$ ({label})")
+            axs[4].plot(ts, s["h"][:, 1], label=f"$h_2$ ({label})")
+    axs[4].axhline(0.0, color="k", lw=0.6)
+    variant = scenario.variants[0]
+    axs[2].axhline(variant["u_max"], color="r", ls=":", lw=0.8)
+    axs[2].axhline(-variant["u_max"], color="r", ls=":", lw=0.8)
+    names = ["$X_1$ vs $x_d$", "$\\hat a$, $\\hat b$ (dotted: true)", "u (N), $v_{opt}$", "W, $-\\dot W$", "$h_1, h_2$ (enforced only)"]
+    for ax, name in zip(axs, names, strict=True):
+        ax.set_ylabel(name)
+        ax.legend(fontsize=6, loc="upper right")
+        ax.grid(alpha=0.3)
+    axs[-1].set_xlabel("t (s)")
+    fig.suptitle(f"{scenario.title} ({scenario.figure})")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _build_controller(spec, model, reference):
+    from ._build import build_controller
+
+    return build_controller(spec, model, reference)
+
+
+@register_runner("ch5_case")
+def run_case(scenario, out_dir: Path, progress):
+    """Each variant once on the true plant, with the Chapter 5 analysis and Figs. 5.1–5.4-style panels.
+
+    `[experiment] also_continuous = true` reruns every variant with `control = "continuous"` (the
+    continuous-time feedback of the thesis's proofs), labelled `<label> (continuous)`.
+    """
+    plant, model = build_plant(scenario.plant), build_plant(scenario.model)
+    reference = build_reference(scenario.reference)
+    kwargs = simulate_kwargs(scenario.simulation)
+    x0 = jnp.asarray(scenario.simulation["x0"])
+    modes = [kwargs["control"]]
+    if scenario.experiment.get("also_continuous", False) and kwargs["control"] != "continuous":
+        modes.append("continuous")
+    results, series, timings = {}, {}, {}
+    runs = [(v, m) for m in modes for v in scenario.variants]
+    for i, (variant, mode) in enumerate(runs):
+        label = variant["label"] if mode == kwargs["control"] else f"{variant['label']} ({mode})"
+        controller = _build_controller(variant, model, reference)
+        progress(f"run {i + 1}/{len(runs)} '{label}': simulating ({mode} control)...")
+        start = time.perf_counter()
+        traj = simulate(plant, controller, x0, **{**kwargs, "control": mode})
+        jax.block_until_ready(traj)
+        timings[label] = {"seconds_including_compile": time.perf_counter() - start}
+        analysis = analyse_case(plant, controller, traj)
+        series[label] = analysis.pop("_series")
+        results[label] = {**_metrics_to_numpy(traj.metrics), **analysis, "control": mode}
+    path = out_dir / f"{scenario.name}_trajectories.png"
+    plot_case(scenario, plant, reference, series, path)
+    return {"results": results, "timings": timings, "figures": [path.name]}
+
+
+@register_runner("ch5_sweep")
+def run_sweep(scenario, out_dir: Path, progress):
+    """One vmapped call over initial guesses (a(0), b(0)) x noise seeds; distribution of convergence times.
+
+    `[experiment]`: `a0_scale` and `b0_scale` (lists of multipliers of the true a, b), `seeds` (int),
+    `noise_std` (per-state sensor noise), `tolerance` (relative parameter error defining convergence).
+    """
+    exp = scenario.experiment
+    for key in ("a0_scale", "b0_scale", "seeds", "noise_std", "tolerance"):
+        if key not in exp:
+            fail(f"experiment.{key}", "required for runner 'ch5_sweep'")
+    plant, model = build_plant(scenario.plant), build_plant(scenario.model)
+    reference = build_reference(scenario.reference)
+    kwargs = simulate_kwargs(scenario.simulation)
+    x0 = jnp.asarray(scenario.simulation["x0"])
+    variant = scenario.variants[0]
+    controller0 = _build_controller(variant, model, reference)
+    a_scale, b_scale = np.asarray(exp["a0_scale"], float), np.asarray(exp["b0_scale"], float)
+    seeds = int(exp["seeds"])
+    if scenario.simulation["t_final"] <= 5.0:  # `--quick` (horizon <= 5 s): a 2 x 2 x 2 smoke grid
+        a_scale, b_scale, seeds = a_scale[[0, -1]], b_scale[[0, -1]], min(seeds, 2)
+    A, B, S = np.meshgrid(a_scale, b_scale, np.arange(seeds), indexing="ij")
+    members = A.size
+    a_true, b_true = np.asarray(plant.a), float(plant.b)
+    std = jnp.asarray(exp["noise_std"], float)
+    period = kwargs["dt"]
+
+    def member(a_s, b_s, seed):
+        theta0 = theta_from_estimates(a_s * jnp.asarray(a_true), b_s * b_true)
+        noise = GaussianNoise(jax.random.PRNGKey(seed), std, period)
+        ctrl = eqx.tree_at(lambda c: (c.theta0, c.measurement_noise), controller0, (theta0, noise),
+                           is_leaf=lambda x: x is None)
+        traj = simulate(plant, ctrl, x0, **kwargs)
+        cont = traj.controller_states
+        theta_hat = cont.theta_hat if hasattr(cont, "theta_hat") else cont
+        rel = jnp.linalg.norm(theta_hat - plant.theta, axis=1) / jnp.linalg.norm(plant.theta)
+        return rel, traj.metrics
+
+    progress(f"{members} members ({len(a_scale)} a0 x {len(b_scale)} b0 x {seeds} seeds) in one vmapped call...")
+    start = time.perf_counter()
+    rel, metrics = jax.jit(jax.vmap(member))(jnp.asarray(A.ravel()), jnp.asarray(B.ravel()),
+                                                      jnp.asarray(S.ravel(), jnp.int32))
+    jax.block_until_ready(rel)
+    elapsed = time.perf_counter() - start
+    steps = round(scenario.simulation["t_final"] / scenario.simulation["dt"])
+    progress(f"  done in {elapsed:.1f} s ({members * steps / elapsed:,.0f} sim-steps/s incl. compile)")
+    ts = np.arange(rel.shape[1]) * kwargs["dt"] * kwargs["save_every"]
+    rel = np.asarray(rel)
+    tol = float(exp["tolerance"])
+    times = np.asarray([settle_time(ts, r, tol) for r in rel])
+    final = rel[:, -1]
+    path = out_dir / f"{scenario.name}_convergence_times.png"
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    fig, axs = plt.subplots(1, 2, figsize=(11, 4))
+    ok = np.isfinite(times)
+    axs[0].hist(times[ok], bins=40)
+    axs[0].set_xlabel(f"time until relative parameter error stays < {tol:g} (s)")
+    axs[0].set_ylabel("members")
+    axs[0].set_title(f"{ok.sum()} of {members} converged within {ts[-1]:.0f} s")
+    axs[1].hist(np.log10(np.maximum(final, 1e-16)), bins=40)
+    axs[1].set_xlabel("log10 final relative parameter error")
+    fig.suptitle(f"{scenario.title}: {members} members, noise std {list(exp['noise_std'])}")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    label = variant["label"]
+    results = {label: {**{f.name: np.asarray(getattr(metrics, f.name)).reshape(members, -1)[:, 0] for f in dataclasses.fields(metrics)},
+                       "convergence_time": times, "final_param_error": final, "members": members,
+                       "converged_fraction": float(ok.mean()),
+                       "convergence_time_quantiles": np.nanquantile(times, [0.05, 0.5, 0.95]) if ok.any() else [np.nan] * 3}}
+    return {"results": results, "timings": {label: {"seconds_including_compile": elapsed, "members": members}},
+            "figures": [path.name]}
+
+
+# --- claims ------------------------------------------------------------------------------------
+def _variant(output, i=0):
+    label = list(output["results"])[i]
+    return label, output["results"][label]
+
+
+def _case_claims(thesis_time, barriers: bool):
+    def claims(scenario, output):
+        out = []
+        for label, r in output["results"].items():
+            if "param_error_final" not in r:
+                continue
+            out.append(_claim(f"'{label}': |a_hat - a|, |b_hat - b| < 1e-3 at the end (§5.6, Theorem 7 / Remark 35)",
+                              max(r["a_error_final"], r["b_error_final"]) < 1e-3,
+                              f"|a err| = {r['a_error_final']:.3g}, |b err| = {r['b_error_final']:.3g}, rel = {r['param_error_final']:.3g}"))
+            t1 = r["time_rel_error_below_1pct"]
+            factor = t1 / thesis_time if np.isfinite(t1) else float("nan")
+            out.append(_claim(f"'{label}': parameters converge in about {thesis_time:g} s (thesis §5.6; 1 % relative error, within a factor 1.5)",
+                              bool(np.isfinite(factor) and factor <= 1.5),
+                              f"1 % reached at {t1:.3g} s (factor {factor:.3g}); |a|,|b| errors < 1e-3 at {r['time_ab_error_below_1e-3']:.3g} s"))
+            if not barriers:
+                out.append(_claim(f"'{label}': W (5.40) is non-increasing (Theorem 7), up to integration error (1e-9 W0)",
+                                  r["max_W_increase"] <= 1e-9 * r["W0"],
+                                  f"largest one-sample increase {r['max_W_increase']:.3g} (W0 = {r['W0']:.3g}); max analytic W_dot {r['max_W_dot']:.3g}"))
+                out.append(_claim(f"'{label}': log W decays at least linearly: rate > 0 and >= beta of (5.48) with the final stack",
+                                  r["log_W_rate"] > 0 and r["log_W_rate"] >= r["beta_theorem7_final_stack"],
+                                  f"fitted rate {r['log_W_rate']:.3g} 1/s after full rank at {r['time_full_rank']:.3g} s; beta = {r['beta_theorem7_final_stack']:.3g}"))
+            else:
+                mh = min(r["min_h"]) if r["min_h"] else float("nan")
+                out.append(_claim(f"'{label}': h1, h2 >= -1e-6 at every sample (forward invariance, §5.6; {r['control']} control)",
+                                  mh >= -1e-6, f"min h1, h2 = {r['min_h']}; relaxed-QP fraction {float(r['relaxed_fraction']):.3g}"))
+            out.append(_claim(f"'{label}': Remark 34 (non-normative spec value): the input bound never binds, max|u| < u_max",
+                              r["max_abs_u"] < scenario.variants[0]["u_max"], f"max|u| = {r['max_abs_u']:.3g} N"))
+        return out
+
+    return claims
+
+
+register_claims("ch5-case1-mass-damper")(_case_claims(20.0, False))
+register_claims("ch5-case2-mass-damper-barriers")(_case_claims(20.0, True))
+register_claims("ch5-case3-underwater-vehicle")(_case_claims(10.0, False))
+register_claims("ch5-case4-underwater-vehicle-barriers")(_case_claims(10.0, True))
+
+
+@register_claims("ch5-noise-fcl-vs-cl")
+def _noise_claims(scenario, output):
+    res = output["results"]
+    fcl = next(r for lbl, r in res.items() if "FCL" in lbl)
+    cl = next(r for lbl, r in res.items() if "CL" in lbl and "FCL" not in lbl)
+    std = scenario.variants[0]["noise_std"]
+    return [_claim(f"Remark 33: with noisy X (std {std}), FCL's final relative parameter error is smaller than smoother-CL's",
+                   fcl["param_error_final"] < cl["param_error_final"],
+                   f"FCL {fcl['param_error_final']:.3g} vs CL {cl['param_error_final']:.3g}")]
+
+
+@register_claims("ch5-sweep-case3")
+def _sweep_claims(scenario, output):
+    label, r = _variant(output)
+    q = np.asarray(r["convergence_time_quantiles"], float)
+    return [_claim(f"sweep: every member converges (relative error < {scenario.experiment['tolerance']}) within the horizon",
+                   r["converged_fraction"] == 1.0,
+                   f"{r['converged_fraction']:.1%} of {r['members']}; time quantiles 5/50/95 % = {np.round(q, 2).tolist()} s"),
+            _claim("sweep: median convergence time within a factor 1.5 of the thesis's 10 s (Case 3)",
+                   bool(np.isfinite(q[1]) and q[1] <= 15.0), f"median {q[1]:.3g} s")]
