@@ -32,7 +32,7 @@ def _input_bound_claims(scenario, output):
     for variant in scenario.variants:
         res = output["results"][variant["label"]]
         peak = float(np.nanmax(res["peak_u"]))
-        claims.append(_claim(f"'{variant['label']}': |u| <= u_max = {variant['u_max']} at every sample (QP (2.40) control-bound rows, spec §4.1)",
+        claims.append(_claim(f"'{variant['label']}': |u| <= u_max = {variant['u_max']} at every sample (the QP's control-bound rows)",
                              peak <= variant["u_max"] * (1 + 1e-9), f"max peak |u| = {peak:.6g}"))
     return claims
 
@@ -193,24 +193,24 @@ def _e2_3(scenario, output):
         res = output["results"][label]
         ts = np.asarray(traj.ts)
         e = np.asarray(traj.diagnostics.tracking_error[:, 0])
-        late = (ts >= 20.0) & (ts < 30.0)
-        rmse_late = np.sqrt(np.mean(e[late] ** 2))
-        claims.append(_claim(f"'{label}': accurate tracking once identified (RMSEx over 20–30 s < 0.02 rad)", rmse_late < 0.02,
-                             f"RMSEx(20–30 s) = {rmse_late:.4f} rad, overall {float(res['rmse']):.4f}"))
+        window = (ts >= 20.0) & (ts < 30.0)  # identified, before the push
+        have = bool(window.sum() > 1)
+        rmse_late = np.sqrt(np.mean(e[window] ** 2)) if have else float("nan")
+        claims.append(_claim(f"'{label}': accurate tracking once identified (RMSEx over 20–30 s < 0.02 rad)",
+                             rmse_late < 0.02 if have else None, f"RMSEx(20–30 s) = {rmse_late:.4f} rad, overall {float(res['rmse']):.4f}"))
         claims.append(_claim(f"'{label}': the velocity ZCBF holds through the push (Δv = 0 at the samples)",
                              float(res["barrier_violation"]) <= 1e-9, f"Δv = {float(res['barrier_violation']):.3g} rad/s"))
         rank = np.asarray(jax.vmap(lambda s: s.rank())(traj.discrete_states.stack))
-        t4 = float(ts[np.argmax(rank >= 4)]) if np.any(rank >= 4) else None
+        t4 = round(float(ts[np.argmax(rank >= 4)]), 2) if np.any(rank >= 4) else None
         W2 = np.asarray(traj.controller_states[1])
-        before = (ts >= 20.0) & (ts < 30.0)
-        drift = np.max(np.abs(W2[before][-1] - W2[before][0])) / max(np.max(np.abs(W2[before][0])), 1e-9)
+        drift = (np.max(np.abs(W2[window][-1] - W2[window][0])) / max(np.max(np.abs(W2[window][0])), 1e-9)) if have else float("nan")
         claims.append(_claim(f"'{label}': rank(H) reaches 4 and Ŵ settle (relative change of Ŵ2 over 20–30 s < 5 %)",
-                             t4 is not None and drift < 0.05,
-                             f"rank 4 at t = {t4 if t4 is None else round(t4, 2)} s; relative Ŵ2 change {drift:.2%}"))
+                             (t4 is not None and drift < 0.05) if have else None, f"rank 4 at t = {t4} s; relative Ŵ2 change {drift:.2%}"))
         v = np.asarray(traj.diagnostics.v_opt[:, 0])
-        first, settled = np.sqrt(np.mean(v[ts < 5.0] ** 2)), np.sqrt(np.mean(v[before] ** 2))
+        first = np.sqrt(np.mean(v[ts < 5.0] ** 2))
+        settled = np.sqrt(np.mean(v[window] ** 2)) if have else float("nan")
         claims.append(_claim(f"'{label}': v_opt is minimised once the dynamics are identified (RMS over 20–30 s < 10 % of the first 5 s)",
-                             settled < 0.1 * first, f"RMS v_opt {first:.3g} (0–5 s) vs {settled:.3g} (20–30 s)"))
+                             settled < 0.1 * first if have else None, f"RMS v_opt {first:.3g} (0–5 s) vs {settled:.3g} (20–30 s)"))
     return claims
 
 
