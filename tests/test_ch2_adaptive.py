@@ -54,8 +54,9 @@ def _arclbf(barrier_gain=100.0, seed=0):
 
 def test_arclbf_keeps_velocity_bounds_under_push_with_50_percent_uncertainty():
     plant = InvertedPendulum().perturbed(0.5, 0.5)
-    traj = simulate(plant, _arclbf(barrier_gain=10.0), jnp.zeros(2), t_final=35.0, dt=1e-3, save_every=100,
-                    disturbance=RectangularPush(6.0, 30.0, 0.2))
+    # Rank(H) = 4 within 0.4 s (E2.3), so a push at 8 s hits an identified controller, as at 30 s.
+    traj = simulate(plant, _arclbf(barrier_gain=10.0), jnp.zeros(2), t_final=10.0, dt=1e-3, save_every=100,
+                    disturbance=RectangularPush(6.0, 8.0, 0.2))
     # The ZCBF rows use ε̂_e one sample late (spec §5.7); the excursion allowed is O(Δt · d).
     assert float(traj.metrics.barrier_violation) <= 1e-2
     assert float(traj.metrics.peak_u[0]) <= 2.0 + 1e-12

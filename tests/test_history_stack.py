@@ -39,15 +39,25 @@ def test_novelty_test_rejects_repeats_and_zero():
     assert int(stack.count) == 1
 
 
-@settings(max_examples=25, deadline=None)
-@given(st.integers(0, 10_000), st.integers(1, 3), st.integers(2, 4))
-def test_replacement_never_lowers_sigma_min(seed, q, r):
-    key = jax.random.PRNGKey(seed)
-    regs = jax.random.normal(key, (60, q, r))
-    stack, (accepted, before, after, was_full) = _record_all(HistoryStack.empty(5, (q, r)), regs, jnp.zeros((60, q)), 0.05)
-    before, after, was_full, accepted = map(np.asarray, (before, after, was_full, accepted))
+@pytest.mark.parametrize("q, r", [(1, 2), (1, 4), (3, 3)])
+def test_replacement_never_lowers_sigma_min(q, r):
+    # 32 random streams in one vmapped call per shape (one compile), instead of one compile per example.
+    regs = jax.random.normal(jax.random.PRNGKey(q * 10 + r), (32, 60, q, r))
+    run = jax.vmap(lambda rg: _record_all(HistoryStack.empty(5, (q, r)), rg, jnp.zeros((60, q)), 0.05)[1])
+    accepted, before, after, was_full = map(np.asarray, run(regs))
+    assert was_full.sum() > 100  # replacements are exercised
     assert np.all(after[was_full] >= before[was_full] - 1e-12)
     assert np.all(after[was_full & accepted] > before[was_full & accepted])
+    assert (was_full & accepted).sum() > 10
+
+
+@settings(max_examples=20, deadline=None)
+@given(st.integers(0, 2**31 - 1))
+def test_replacement_never_lowers_sigma_min_property(seed):
+    regs = jax.random.normal(jax.random.PRNGKey(seed), (60, 1, 2))
+    _, (accepted, before, after, was_full) = _record_all(HistoryStack.empty(5, (1, 2)), regs, jnp.zeros((60, 1)), 0.05)
+    before, after, was_full = map(np.asarray, (before, after, was_full))
+    assert np.all(after[was_full] >= before[was_full] - 1e-12)
 
 
 def test_residuals_use_current_estimate_and_mask():

@@ -49,20 +49,25 @@ def min_eigenvalue(H: Float[Array, "r r"], sweeps: int = 8) -> Float[Array, ""]:
     if r == 2:
         a, b, c = H[0, 0], H[0, 1], H[1, 1]
         return 0.5 * (a + c) - jnp.sqrt(0.25 * (a - c) ** 2 + b**2)
-    A = 0.5 * (H + H.T)
-    for _ in range(sweeps):
-        for p in range(r - 1):
-            for q in range(p + 1, r):
-                app, aqq, apq = A[p, p], A[q, q], A[p, q]
-                small = jnp.abs(apq) < 1e-300
-                theta = (aqq - app) / jnp.where(small, 1.0, 2.0 * apq)
-                t = jnp.sign(theta) / (jnp.abs(theta) + jnp.sqrt(theta**2 + 1.0))
-                t = jnp.where(theta == 0, 1.0, t)
-                t = jnp.where(small, 0.0, t)
-                c = 1.0 / jnp.sqrt(t**2 + 1.0)
-                sn = t * c
-                rot = jnp.eye(r, dtype=A.dtype).at[p, p].set(c).at[q, q].set(c).at[p, q].set(sn).at[q, p].set(-sn)
-                A = rot.T @ A @ rot
+    pairs = [(p, q) for p in range(r - 1) for q in range(p + 1, r)]
+
+    def sweep(_, A):
+        for p, q in pairs:  # static: one cyclic Jacobi sweep
+            app, aqq, apq = A[p, p], A[q, q], A[p, q]
+            small = jnp.abs(apq) < 1e-300
+            theta = (aqq - app) / jnp.where(small, 1.0, 2.0 * apq)
+            t = jnp.sign(theta) / (jnp.abs(theta) + jnp.sqrt(theta**2 + 1.0))
+            t = jnp.where(small, 0.0, jnp.where(theta == 0, 1.0, t))
+            c = 1.0 / jnp.sqrt(t**2 + 1.0)
+            sn = t * c
+            # A <- Jᵀ A J with the rotation J in the (p, q) plane: only rows/columns p, q change.
+            row_p, row_q = A[p], A[q]
+            A = A.at[p].set(c * row_p - sn * row_q).at[q].set(sn * row_p + c * row_q)
+            col_p, col_q = A[:, p], A[:, q]
+            A = A.at[:, p].set(c * col_p - sn * col_q).at[:, q].set(sn * col_p + c * col_q)
+        return A
+
+    A = jax.lax.fori_loop(0, sweeps, sweep, 0.5 * (H + H.T))
     return jnp.min(jnp.diagonal(A))
 
 
