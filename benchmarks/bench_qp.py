@@ -53,7 +53,9 @@ def random_problems(rng, batch, n, k, cond=1e2):
 
 
 def time_min(fn, repeat):
-    return min(timeit.repeat(lambda: jax.block_until_ready(fn()), number=1, repeat=repeat))
+    return min(
+        timeit.repeat(lambda: jax.block_until_ready(fn()), number=1, repeat=repeat)
+    )
 
 
 def compile_and_time(f, args, repeat):
@@ -72,7 +74,12 @@ _CL.tol_gap_abs = _CL.tol_gap_rel = _CL.tol_feas = 1e-10
 def clarabel_ref(H, c, A, b):
     n, k = H.shape[0], A.shape[0]
     res = clarabel.DefaultSolver(
-        sp.csc_matrix(np.triu(H)), c, sp.csc_matrix(A), b, [clarabel.NonnegativeConeT(k)], _CL
+        sp.csc_matrix(np.triu(H)),
+        c,
+        sp.csc_matrix(A),
+        b,
+        [clarabel.NonnegativeConeT(k)],
+        _CL,
     ).solve()
     x, lam = np.array(res.x), np.array(res.z)
     act = lam > 1e-7 * (1 + lam.max())
@@ -87,15 +94,23 @@ def clarabel_ref(H, c, A, b):
 
 def cvxpy_osqp(H, c, A, b):
     z = cp.Variable(H.shape[0])
-    prob = cp.Problem(cp.Minimize(0.5 * cp.quad_form(z, cp.psd_wrap(H)) + c @ z), [A @ z <= b])
-    prob.solve(solver=cp.OSQP, eps_abs=1e-10, eps_rel=1e-10, polish=True, max_iter=100_000)
+    prob = cp.Problem(
+        cp.Minimize(0.5 * cp.quad_form(z, cp.psd_wrap(H)) + c @ z), [A @ z <= b]
+    )
+    prob.solve(
+        solver=cp.OSQP, eps_abs=1e-10, eps_rel=1e-10, polish=True, max_iter=100_000
+    )
     return z.value
 
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="1,000-problem batches, fewer repeats")
-    parser.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "qp.json"))
+    parser.add_argument(
+        "--quick", action="store_true", help="1,000-problem batches, fewer repeats"
+    )
+    parser.add_argument(
+        "--out", default=os.path.join(os.path.dirname(__file__), "results", "qp.json")
+    )
     args = parser.parse_args()
     batch = 1_000 if args.quick else 10_000
     repeat = 3 if args.quick else 7
@@ -138,8 +153,14 @@ def main():
                 f = jax.jit(
                     jax.vmap(
                         lambda Q, q, G, h, tol=tol: qpax.solve_qp(
-                            Q, q, jnp.zeros((0, Q.shape[0]), Q.dtype), jnp.zeros((0,), Q.dtype), G, h,
-                            solver_tol=tol, max_iter=50,
+                            Q,
+                            q,
+                            jnp.zeros((0, Q.shape[0]), Q.dtype),
+                            jnp.zeros((0,), Q.dtype),
+                            G,
+                            h,
+                            solver_tol=tol,
+                            max_iter=50,
                         )
                     )
                 )
@@ -158,14 +179,19 @@ def main():
                     "max_err_vs_clarabel": float(np.nanmax(np.abs(z - z_ref))),
                     "converged_fraction": float(conv.astype(bool).mean()),
                     "nonfinite_count": int(bad.sum()),
-                    "speedup_ours_f64_vs_this": (run / batch * 1e6) / row["ours_f64"]["us_per_problem"],
+                    "speedup_ours_f64_vs_this": (run / batch * 1e6)
+                    / row["ours_f64"]["us_per_problem"],
                 }
                 print(tag, row[tag])
 
         # ElastiQP: L1-elastic min ½x'Qx + q'x + penalty·t, Gx - t <= h, t >= 0; a penalty far above
         # every multiplier makes it exact on feasible problems. Float64 only; vmap is sequential.
         f = jax.jit(
-            jax.vmap(lambda Q, q, G, h: ejax.solve(Q, q, G, h, 1e6, eps_abs=1e-10, target_kappa=0.0).x)
+            jax.vmap(
+                lambda Q, q, G, h: (
+                    ejax.solve(Q, q, G, h, 1e6, eps_abs=1e-10, target_kappa=0.0).x
+                )
+            )
         )
         P = [jnp.asarray(x) for x in (H, c, A, b)]
         first, run = compile_and_time(f, P, repeat)
@@ -175,7 +201,8 @@ def main():
             "us_per_problem": run / batch * 1e6,
             "max_err_vs_ours": float(np.abs(z - z_ours).max()),
             "max_err_vs_clarabel": float(np.abs(z - z_ref).max()),
-            "speedup_ours_f64_vs_this": (run / batch * 1e6) / row["ours_f64"]["us_per_problem"],
+            "speedup_ours_f64_vs_this": (run / batch * 1e6)
+            / row["ours_f64"]["us_per_problem"],
         }
         print("elastiqp", row["elastiqp_das_f64"])
 
@@ -191,18 +218,31 @@ def main():
             "us_per_problem": t / n_loop * 1e6,
             "max_err_vs_ours": float(np.abs(zs - z_ours[:n_loop]).max()),
             "max_err_vs_clarabel": float(np.abs(zs - z_ref[:n_loop]).max()),
-            "speedup_ours_f64_vs_this": (t / n_loop * 1e6) / row["ours_f64"]["us_per_problem"],
+            "speedup_ours_f64_vs_this": (t / n_loop * 1e6)
+            / row["ours_f64"]["us_per_problem"],
         }
         print("cvxpy+osqp", row["cvxpy_osqp_loop_f64"])
         results.append(row)
 
     versions = {
         p: importlib.metadata.version(p)
-        for p in ("jax", "jaxlib", "equinox", "qpax", "elastiqp", "cvxpy", "osqp", "clarabel", "numpy")
+        for p in (
+            "jax",
+            "jaxlib",
+            "equinox",
+            "qpax",
+            "elastiqp",
+            "cvxpy",
+            "osqp",
+            "clarabel",
+            "numpy",
+        )
     }
     out = {
         "benchmark": "qp",
-        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(
+            timespec="seconds"
+        ),
         "device": str(jax.devices()[0]),
         "device_kind": jax.devices()[0].device_kind,
         "cpu_count": os.cpu_count(),

@@ -55,7 +55,12 @@ def clarabel_qp(H, c, A, b):
     """Clarabel, then a numpy KKT solve on its active set (kept only when it verifies)."""
     n, k = H.shape[0], A.shape[0]
     solver = clarabel.DefaultSolver(
-        sp.csc_matrix(np.triu(H)), c, sp.csc_matrix(A), b, [clarabel.NonnegativeConeT(k)], _CLARABEL
+        sp.csc_matrix(np.triu(H)),
+        c,
+        sp.csc_matrix(A),
+        b,
+        [clarabel.NonnegativeConeT(k)],
+        _CLARABEL,
     )
     res = solver.solve()
     x, lam = np.array(res.x), np.array(res.z)
@@ -66,8 +71,31 @@ def clarabel_qp(H, c, A, b):
     except np.linalg.LinAlgError:
         return x, False
     z, lam_act = sol[:n], sol[n:]
-    ok = (A @ z - b).max(initial=0) <= 1e-9 * (1 + np.abs(b).max()) and lam_act.min(initial=0) >= -1e-9
+    ok = (A @ z - b).max(initial=0) <= 1e-9 * (1 + np.abs(b).max()) and lam_act.min(
+        initial=0
+    ) >= -1e-9
     return (z, True) if ok else (x, False)
+
+
+def enumeration_reference(H, c, A, b):
+    """Exact, independent NumPy reference: the KKT point over every active set of <= n rows.
+
+    Used where Clarabel's own active-set polish does not verify (then raw Clarabel at tol 1e-10
+    is only ~1e-5..1 accurate on these random problems, so it cannot referee a 1e-8 check).
+    """
+    n, k = H.shape[0], A.shape[0]
+    for size in range(min(n, k) + 1):
+        for S in itertools.combinations(range(k), size):
+            S = list(S)
+            K = np.block([[H, A[S].T], [A[S], np.zeros((size, size))]])
+            try:
+                sol = np.linalg.solve(K, np.concatenate([-c, b[S]]))
+            except np.linalg.LinAlgError:
+                continue
+            z, lam = sol[:n], sol[n:]
+            if (A @ z - b).max(initial=0) <= 1e-10 * (1 + np.abs(b).max()) and lam.min(initial=0) >= -1e-10:
+                return z
+    raise AssertionError("no KKT point found by enumeration")
 
 
 def elastic_reference(H, c, A, b, w):
@@ -132,12 +160,22 @@ def _check_vs_clarabel(n, k, batch, seed):
     z_ref = np.stack([r[0] for r in refs])
     polished = np.array([r[1] for r in refs])
     err = np.abs(np.asarray(sol.z) - z_ref).max(axis=1)
-    print(f"{n}x{k}: {batch} QPs, ours {t_ours:.2f} s (incl. compile), Clarabel loop {t_ref:.2f} s")
+    print(
+        f"{n}x{k}: {batch} QPs, ours {t_ours:.2f} s (incl. compile), Clarabel loop {t_ref:.2f} s"
+    )
     assert (_status(sol) == SOLVED).all()
     assert polished.mean() > 0.995
     assert err[polished].max() <= 1e-8
-    # Where the polish did not verify, raw Clarabel (tol 1e-10) is itself only ~1e-7 accurate.
-    assert err.max(initial=0) <= 1e-5
+    # Where Clarabel's polish did not verify, raw Clarabel is not accurate enough to referee:
+    # compare with the exact enumeration instead, and check ours is no worse than Clarabel's point.
+    z_ours = np.asarray(sol.z)
+    for i in np.nonzero(~polished)[0]:
+        z_enum = enumeration_reference(H[i], c[i], A[i], b[i])
+        assert np.abs(z_ours[i] - z_enum).max() <= 1e-8
+        cost = lambda z: 0.5 * z @ H[i] @ z + c[i] @ z
+        assert cost(z_ours[i]) <= cost(z_ref[i]) + 1e-9 * (1 + abs(cost(z_ref[i])))
+    print(f"{n}x{k}: max |Δz| {err[polished].max():.2e} vs polished Clarabel ({polished.sum()} problems), "
+          f"{(~polished).sum()} checked against the exact enumeration")
     assert (np.asarray(sol.violation) == 0).all()
 
 
@@ -158,7 +196,9 @@ def test_matches_clarabel_10k(n, k):
 def test_enumerate_method_agrees_with_dual():
     rng = np.random.default_rng(3)
     H, c, A, b = random_problems(rng, BATCH, 2, 4)
-    enum = jax.jit(jax.vmap(lambda *p: qp.ActiveSetQP(method="enumerate").solve(*p)))(H, c, A, b)
+    enum = jax.jit(jax.vmap(lambda *p: qp.ActiveSetQP(method="enumerate").solve(*p)))(
+        H, c, A, b
+    )
     dual = solve_batch(H, c, A, b)
     assert (_status(enum) == SOLVED).all()
     np.testing.assert_allclose(enum.z, dual.z, atol=1e-10)
@@ -174,7 +214,9 @@ def test_projected_gradient_vs_active_set():
     solved = st_pg == SOLVED
     assert solved.mean() > 0.97
     assert not (st_pg == RELAXED).any()  # every problem is feasible
-    np.testing.assert_allclose(np.asarray(pg.z)[solved], np.asarray(ex.z)[solved], atol=1e-10)
+    np.testing.assert_allclose(
+        np.asarray(pg.z)[solved], np.asarray(ex.z)[solved], atol=1e-10
+    )
     assert np.isfinite(np.asarray(pg.z)).all()
 
 
@@ -196,8 +238,11 @@ def _pad3(A, b, mask):
     k = A.shape[0]
     mask = np.ones(k, bool) if mask is None else mask
     pad = 3 - k
-    return (np.vstack([A, np.zeros((pad, A.shape[1]))]), np.append(b, np.zeros(pad)),
-            np.append(mask, np.zeros(pad, bool)))
+    return (
+        np.vstack([A, np.zeros((pad, A.shape[1]))]),
+        np.append(b, np.zeros(pad)),
+        np.append(mask, np.zeros(pad, bool)),
+    )
 
 
 def _degenerate_cases():
@@ -208,17 +253,69 @@ def _degenerate_cases():
     base_b = np.array([1.0, 0.5])
     z_base = clarabel_qp(H, c, base_A, base_b)[0]
     cases = [
-        ("zero row", np.vstack([base_A, [0.0, 0.0]]), np.append(base_b, 0.0), None, z_base),
-        ("zero row b>0", np.vstack([base_A, [0.0, 0.0]]), np.append(base_b, 3.0), None, z_base),
-        ("duplicate rows", np.vstack([base_A, base_A[:1]]), np.append(base_b, base_b[0]), None, z_base),
-        ("parallel rows", np.vstack([base_A, 3 * base_A[:1]]), np.append(base_b, 3 * base_b[0]), None, z_base),
-        ("parallel looser", np.vstack([base_A, 2 * base_A[:1]]), np.append(base_b, 5.0), None, z_base),
-        ("all masked", base_A, base_b, np.array([False, False]), np.linalg.solve(H, -c)),
-        ("masked NaN row", np.vstack([base_A, [np.nan, 1.0]]), np.append(base_b, np.nan),
-         np.array([True, True, False]), z_base),
-        ("b=+inf row", np.vstack([base_A, [5.0, 1.0]]), np.append(base_b, np.inf), None, z_base),
-        ("three rows through optimum", np.vstack([base_A, [2.0, 0.0]]), np.append(base_b, 2 * z_base[0]),
-         None, z_base),
+        (
+            "zero row",
+            np.vstack([base_A, [0.0, 0.0]]),
+            np.append(base_b, 0.0),
+            None,
+            z_base,
+        ),
+        (
+            "zero row b>0",
+            np.vstack([base_A, [0.0, 0.0]]),
+            np.append(base_b, 3.0),
+            None,
+            z_base,
+        ),
+        (
+            "duplicate rows",
+            np.vstack([base_A, base_A[:1]]),
+            np.append(base_b, base_b[0]),
+            None,
+            z_base,
+        ),
+        (
+            "parallel rows",
+            np.vstack([base_A, 3 * base_A[:1]]),
+            np.append(base_b, 3 * base_b[0]),
+            None,
+            z_base,
+        ),
+        (
+            "parallel looser",
+            np.vstack([base_A, 2 * base_A[:1]]),
+            np.append(base_b, 5.0),
+            None,
+            z_base,
+        ),
+        (
+            "all masked",
+            base_A,
+            base_b,
+            np.array([False, False]),
+            np.linalg.solve(H, -c),
+        ),
+        (
+            "masked NaN row",
+            np.vstack([base_A, [np.nan, 1.0]]),
+            np.append(base_b, np.nan),
+            np.array([True, True, False]),
+            z_base,
+        ),
+        (
+            "b=+inf row",
+            np.vstack([base_A, [5.0, 1.0]]),
+            np.append(base_b, np.inf),
+            None,
+            z_base,
+        ),
+        (
+            "three rows through optimum",
+            np.vstack([base_A, [2.0, 0.0]]),
+            np.append(base_b, 2 * z_base[0]),
+            None,
+            z_base,
+        ),
     ]
     return [(name, H, c, A, b, m, z) for name, A, b, m, z in cases]
 
@@ -232,23 +329,52 @@ def test_degenerate_cases(dtype):
         sol = solve_one(*args, jnp.asarray(mask))
         assert sol.z.dtype == dtype, name
         assert int(sol.status._value) == SOLVED, name
-        assert np.isfinite(np.asarray(sol.z)).all() and np.isfinite(np.asarray(sol.multipliers)).all(), name
+        assert (
+            np.isfinite(np.asarray(sol.z)).all()
+            and np.isfinite(np.asarray(sol.multipliers)).all()
+        ), name
         np.testing.assert_allclose(sol.z, z_expected, atol=atol, err_msg=name)
         lam = np.asarray(sol.multipliers, np.float64)
         A64 = np.where(np.isfinite(A), A, 0.0)
         assert (lam[~mask] == 0).all(), name
         stationarity = H @ np.asarray(sol.z, np.float64) + c + A64.T @ lam
-        assert np.abs(stationarity).max() <= (1e-8 if dtype == np.float64 else 1e-3), name
+        assert np.abs(stationarity).max() <= (1e-8 if dtype == np.float64 else 1e-3), (
+            name
+        )
 
 
 def _infeasible_cases():
     H = np.array([[2.0, 0.3], [0.3, 1.0]])
     c = np.array([-4.0, -3.0])
     return [
-        ("opposite half-planes", H, c, np.array([[1.0, 0.0], [-1.0, 0.0]]), np.array([-1.0, -1.0])),
-        ("zero row b<0", H, c, np.array([[1.0, 1.0], [0.0, 0.0]]), np.array([1.0, -0.5])),
-        ("triangle", H, c, np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, -1.0]]), np.array([-1.0, -1.0, -1.0])),
-        ("far apart", H, c, np.array([[1.0, 2.0], [-1.0, -2.0], [1.0, -1.0]]), np.array([-50.0, -50.0, 1.0])),
+        (
+            "opposite half-planes",
+            H,
+            c,
+            np.array([[1.0, 0.0], [-1.0, 0.0]]),
+            np.array([-1.0, -1.0]),
+        ),
+        (
+            "zero row b<0",
+            H,
+            c,
+            np.array([[1.0, 1.0], [0.0, 0.0]]),
+            np.array([1.0, -0.5]),
+        ),
+        (
+            "triangle",
+            H,
+            c,
+            np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, -1.0]]),
+            np.array([-1.0, -1.0, -1.0]),
+        ),
+        (
+            "far apart",
+            H,
+            c,
+            np.array([[1.0, 2.0], [-1.0, -2.0], [1.0, -1.0]]),
+            np.array([-50.0, -50.0, 1.0]),
+        ),
     ]
 
 
@@ -270,7 +396,12 @@ def test_infeasible_relaxed(dtype):
         rtol = 1e-7 if dtype == np.float64 else 1e-1
         np.testing.assert_allclose(sol.z, ref, rtol=rtol, atol=rtol, err_msg=name)
         s = np.maximum(A @ np.asarray(sol.z, np.float64) - b, 0)
-        np.testing.assert_allclose(np.asarray(sol.multipliers)[: len(b)], w * s, rtol=max(rtol, 1e-6), atol=rtol * w)
+        np.testing.assert_allclose(
+            np.asarray(sol.multipliers)[: len(b)],
+            w * s,
+            rtol=max(rtol, 1e-6),
+            atol=rtol * w,
+        )
         np.testing.assert_allclose(sol.violation, s.max(), rtol=max(rtol, 1e-6))
 
 
@@ -285,7 +416,11 @@ def test_infeasible_batch_mixed_with_feasible():
     sol = solve_batch(H, c, A, b)
     st_ = _status(sol)
     assert st_[3] == RELAXED and (np.delete(st_, 3) == SOLVED).all()
-    np.testing.assert_allclose(np.delete(np.asarray(sol.z), 3, 0), np.delete(np.asarray(ref.z), 3, 0), atol=1e-14)
+    np.testing.assert_allclose(
+        np.delete(np.asarray(sol.z), 3, 0),
+        np.delete(np.asarray(ref.z), 3, 0),
+        atol=1e-14,
+    )
 
 
 def test_float32_random_matches_float64():
@@ -298,7 +433,9 @@ def test_float32_random_matches_float64():
     ok = _status(sol32) == SOLVED
     assert ok.mean() > 0.99
     scale = 1 + np.abs(np.asarray(sol64.z)).max(axis=1)
-    assert (np.abs(np.asarray(sol32.z) - np.asarray(sol64.z)).max(axis=1) / scale)[ok].max() < 1e-3
+    assert (np.abs(np.asarray(sol32.z) - np.asarray(sol64.z)).max(axis=1) / scale)[
+        ok
+    ].max() < 1e-3
 
 
 # ------------------------------------------------------------------------------------ masking
@@ -344,32 +481,50 @@ def test_closed_form_matches_active_set():
 
 
 def test_closed_form_special_values():
-    sol = qp.solve_scalar_slack_qp(1.0, 0.0, 10.0, -1.0, 1.0)  # psi1 = 0: v = 0, rho = psi0
+    sol = qp.solve_scalar_slack_qp(
+        1.0, 0.0, 10.0, -1.0, 1.0
+    )  # psi1 = 0: v = 0, rho = psi0
     np.testing.assert_allclose(sol.z, [0.0, 1.0])
     np.testing.assert_allclose(sol.multipliers, [20.0, 0.0, 0.0])
     sol = qp.solve_scalar_slack_qp(-1.0, 3.0, 10.0, -1.0, 1.0)  # CLF inactive
     np.testing.assert_allclose(sol.z, [0.0, 0.0])
-    sol = qp.solve_scalar_slack_qp(1.0, 1.0, 1.0, -jnp.inf, jnp.inf)  # unbounded interval
+    sol = qp.solve_scalar_slack_qp(
+        1.0, 1.0, 1.0, -jnp.inf, jnp.inf
+    )  # unbounded interval
     np.testing.assert_allclose(sol.z, [-0.5, 0.5])
-    sol32 = qp.solve_scalar_slack_qp(*(np.float32(x) for x in (1.0, 1e-13, 1.0, -1.0, 1.0)))
+    sol32 = qp.solve_scalar_slack_qp(
+        *(np.float32(x) for x in (1.0, 1e-13, 1.0, -1.0, 1.0))
+    )
     assert sol32.z.dtype == jnp.float32 and np.isfinite(np.asarray(sol32.z)).all()
 
 
 def test_intersect_intervals_rule():
     lo, up, relaxed = qp.intersect_intervals(-1.0, 1.0, 0.5, 3.0)
     assert (float(lo), float(up), bool(relaxed)) == (0.5, 1.0, False)
-    lo, up, relaxed = qp.intersect_intervals(-1.0, 1.0, 2.0, 3.0)  # soft above hard: upper end
+    lo, up, relaxed = qp.intersect_intervals(
+        -1.0, 1.0, 2.0, 3.0
+    )  # soft above hard: upper end
     assert (float(lo), float(up), bool(relaxed)) == (1.0, 1.0, True)
-    lo, up, relaxed = qp.intersect_intervals(-1.0, 1.0, -5.0, -2.0)  # soft below: lower end
+    lo, up, relaxed = qp.intersect_intervals(
+        -1.0, 1.0, -5.0, -2.0
+    )  # soft below: lower end
     assert (float(lo), float(up), bool(relaxed)) == (-1.0, -1.0, True)
-    lo, up, relaxed = qp.intersect_intervals(-1.0, 1.0, 0.6, 0.2)  # soft rows contradict
+    lo, up, relaxed = qp.intersect_intervals(
+        -1.0, 1.0, 0.6, 0.2
+    )  # soft rows contradict
     assert bool(relaxed) and float(lo) == float(up) == pytest.approx(0.4)
-    lo, up = qp.intersect_bounds(jnp.array([-1.0, 0.2, 9.0]), jnp.array([3.0, 1.0]), jnp.array([True, True, False]))
+    lo, up = qp.intersect_bounds(
+        jnp.array([-1.0, 0.2, 9.0]),
+        jnp.array([3.0, 1.0]),
+        jnp.array([True, True, False]),
+    )
     assert (float(lo), float(up)) == (0.2, 1.0)
 
 
 def test_closed_form_relaxed_reports_soft_violation():
-    sol = qp.solve_scalar_slack_qp(1.0, 2.0, 5.0, 2.0, 3.0, hard_lower=-1.0, hard_upper=1.0)
+    sol = qp.solve_scalar_slack_qp(
+        1.0, 2.0, 5.0, 2.0, 3.0, hard_lower=-1.0, hard_upper=1.0
+    )
     assert int(sol.status._value) == RELAXED
     assert float(sol.z[0]) == 1.0
     assert float(sol.violation) == pytest.approx(1.0)
@@ -422,7 +577,11 @@ def _gradient_problem(rng, relaxed):
         s = _solve_35(H, c, A, b, np.ones(k, bool))
         lam, res = np.asarray(s.multipliers), np.asarray(A @ s.z - b)
         active = lam > 1e-3
-        if 1 <= active.sum() <= 2 and (res[~active] < -1e-3).all() and (lam[active] > 1e-2).all():
+        if (
+            1 <= active.sum() <= 2
+            and (res[~active] < -1e-3).all()
+            and (lam[active] > 1e-2).all()
+        ):
             return H, c, A, b
     raise AssertionError("no non-degenerate problem drawn")
 
@@ -439,6 +598,7 @@ def test_gradients_match_finite_differences(relaxed):
     args = [H, c, A, b, w]
     grads = _grad_35(*args, wz, wl)
     for i, g in enumerate(grads):
+
         def fi(x, i=i):
             a = list(args)
             a[i] = x
@@ -446,15 +606,21 @@ def test_gradients_match_finite_differences(relaxed):
 
         # Relaxed: lambda = w s ~ 3e2, so round-off needs a larger step (central FD error ~ eps^2).
         g_fd = _fd_grad(fi, args[i], eps=1e-4 if (relaxed or i == 4) else 1e-6)
-        if i == 0:  # only the symmetric part of H matters: compare symmetrised gradients
+        if (
+            i == 0
+        ):  # only the symmetric part of H matters: compare symmetrised gradients
             g, g_fd = 0.5 * (g + g.T), 0.5 * (g_fd + g_fd.T)
         if i == 4 and not relaxed:
             assert float(g) == 0.0  # w does not enter a feasible QP's solution
         np.testing.assert_allclose(g, g_fd, rtol=1e-5, atol=1e-7)
     # forward mode agrees with reverse mode
     tangents = [rng.normal(size=np.shape(x)) for x in args]
-    _, jvp = _jvp_35(tuple(args) + (wz, wl), tuple(tangents) + (np.zeros(n), np.zeros(k)))
-    np.testing.assert_allclose(jvp, sum(np.sum(g * t) for g, t in zip(grads, tangents)), rtol=1e-9)
+    _, jvp = _jvp_35(
+        tuple(args) + (wz, wl), tuple(tangents) + (np.zeros(n), np.zeros(k))
+    )
+    np.testing.assert_allclose(
+        jvp, sum(np.sum(g * t) for g, t in zip(grads, tangents, strict=True)), rtol=1e-9
+    )
 
 
 def test_gradients_finite_at_degenerate_points():
@@ -491,18 +657,22 @@ def test_closed_form_gradients():
     args = (0.8, -1.3, 2.0, -0.1, 0.3)  # non-degenerate, v clipped at the lower bound
     args2 = (0.8, -1.3, 2.0, -1.0, 1.5)  # interior
     for a in (args, args2):
+
         def f(*x):
             s = qp.solve_scalar_slack_qp(*x)
             return s.z[0] + 0.7 * s.z[1] + 0.1 * jnp.sum(s.multipliers)
 
         g = jax.grad(f, argnums=(0, 1, 2, 3, 4))(*a)
         for i in range(5):
-            def fi(x, i=i):
+
+            def fi(x, i=i, a=a):
                 aa = list(a)
                 aa[i] = float(x)
                 return float(f(*aa))
 
-            np.testing.assert_allclose(g[i], _fd_grad(fi, np.array(a[i])), rtol=1e-5, atol=1e-8)
+            np.testing.assert_allclose(
+                g[i], _fd_grad(fi, np.array(a[i])), rtol=1e-5, atol=1e-8
+            )
 
 
 # ------------------------------------------------------------------------- property-based (KKT)
@@ -516,7 +686,11 @@ def _solve_35(H, c, A, b, mask):
 _floats = st.floats(-3.0, 3.0, allow_nan=False, allow_infinity=False)
 
 
-@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(
+    max_examples=60,
+    deadline=None,
+    suppress_health_check=[HealthCheck.function_scoped_fixture],
+)
 @given(
     R=hnp.arrays(np.float64, (3, 3), elements=_floats),
     c=hnp.arrays(np.float64, (3,), elements=_floats),
@@ -537,7 +711,9 @@ def test_kkt_conditions_hold(R, c, A, z0, s, mask):
     assert np.abs(H @ z + c + A.T @ lam).max() <= tol  # stationarity
     assert res.max() <= tol  # primal feasibility
     assert lam.min() >= 0 and (lam[~mask] == 0).all()  # dual feasibility
-    assert np.abs(lam * res).max() <= tol * (1 + np.abs(lam).max())  # complementary slackness
+    assert np.abs(lam * res).max() <= tol * (
+        1 + np.abs(lam).max()
+    )  # complementary slackness
 
 
 # ----------------------------------------------------------------------- compilation & errors
@@ -559,12 +735,30 @@ def test_no_recompilation_when_values_change():
 @pytest.mark.parametrize(
     "args,match",
     [
-        ((np.eye(2)[0], np.zeros(2), np.zeros((1, 2)), np.zeros(1)), r"`H` must be a square matrix"),
-        ((np.zeros((2, 3)), np.zeros(2), np.zeros((1, 2)), np.zeros(1)), r"`H` must be a square matrix"),
-        ((np.eye(2), np.zeros(3), np.zeros((1, 2)), np.zeros(1)), r"`c` must have shape \(2,\)"),
-        ((np.eye(2), np.zeros(2), np.zeros((1, 3)), np.zeros(1)), r"`A` must have shape \(k, 2\)"),
-        ((np.eye(2), np.zeros(2), np.zeros(2), np.zeros(1)), r"`A` must have shape \(k, 2\)"),
-        ((np.eye(2), np.zeros(2), np.zeros((1, 2)), np.zeros(2)), r"`b` must have shape \(1,\)"),
+        (
+            (np.eye(2)[0], np.zeros(2), np.zeros((1, 2)), np.zeros(1)),
+            r"`H` must be a square matrix",
+        ),
+        (
+            (np.zeros((2, 3)), np.zeros(2), np.zeros((1, 2)), np.zeros(1)),
+            r"`H` must be a square matrix",
+        ),
+        (
+            (np.eye(2), np.zeros(3), np.zeros((1, 2)), np.zeros(1)),
+            r"`c` must have shape \(2,\)",
+        ),
+        (
+            (np.eye(2), np.zeros(2), np.zeros((1, 3)), np.zeros(1)),
+            r"`A` must have shape \(k, 2\)",
+        ),
+        (
+            (np.eye(2), np.zeros(2), np.zeros(2), np.zeros(1)),
+            r"`A` must have shape \(k, 2\)",
+        ),
+        (
+            (np.eye(2), np.zeros(2), np.zeros((1, 2)), np.zeros(2)),
+            r"`b` must have shape \(1,\)",
+        ),
     ],
 )
 def test_shape_errors(args, match):
@@ -576,13 +770,17 @@ def test_shape_errors(args, match):
 
 def test_mask_shape_error():
     with pytest.raises(ValueError, match=r"`row_mask` must have shape \(1,\)"):
-        qp.solve_qp(np.eye(2), np.zeros(2), np.zeros((1, 2)), np.zeros(1), np.ones(3, bool))
+        qp.solve_qp(
+            np.eye(2), np.zeros(2), np.zeros((1, 2)), np.zeros(1), np.ones(3, bool)
+        )
     with pytest.raises(ValueError, match="method"):
         qp.ActiveSetQP(method="simplex")
 
 
 def test_no_rows():
-    sol = qp.solve_qp(np.eye(2) * 2, np.array([2.0, -4.0]), np.zeros((0, 2)), np.zeros(0))
+    sol = qp.solve_qp(
+        np.eye(2) * 2, np.array([2.0, -4.0]), np.zeros((0, 2)), np.zeros(0)
+    )
     np.testing.assert_allclose(sol.z, [-1.0, 2.0])
     assert sol.multipliers.shape == (0,)
 

@@ -10,7 +10,6 @@ from jaxtyping import Array, Bool, Float
 
 from .._misc import as_float
 from ._base import AbstractQPSolver, QPSolution, QPStatus, prepare_problem, violation_of
-from ._select import dual_active_set
 from ._kkt import (
     Whitened,
     feas_rtol,
@@ -22,15 +21,23 @@ from ._kkt import (
     pivot_rtol,
     residual_scale,
 )
+from ._select import dual_active_set
 
 
 def subset_table(k: int, max_size: int) -> list[np.ndarray]:
     """Static index subsets of `range(k)` of each size `1..max_size` (built with itertools at trace time)."""
-    return [np.array(list(itertools.combinations(range(k), j)), dtype=np.int32) for j in range(1, max_size + 1)]
+    return [
+        np.array(list(itertools.combinations(range(k), j)), dtype=np.int32)
+        for j in range(1, max_size + 1)
+    ]
 
 
 def enumerate_active_sets(
-    M: Float[Array, "k k"], r: Float[Array, " k"], mask: Bool[Array, " k"], max_size: int, rtol: float
+    M: Float[Array, "k k"],
+    r: Float[Array, " k"],
+    mask: Bool[Array, " k"],
+    max_size: int,
+    rtol: float,
 ) -> tuple[Bool[Array, " k"], Float[Array, ""]]:
     r"""Best active set among all subsets of at most `max_size` rows, by KKT violation.
 
@@ -58,7 +65,9 @@ def enumerate_active_sets(
         lam, ok = ldl_solve(MSS, r[idx], rtol)  # (C, j), (C,)
         res = r[None, :]
         for p in range(j):
-            res = res - M[idx[:, p], :] * lam[:, p : p + 1]  # (C, k): r - M[:, S] lambda_S
+            res = (
+                res - M[idx[:, p], :] * lam[:, p : p + 1]
+            )  # (C, k): r - M[:, S] lambda_S
         dual = jnp.max(-lam * diag[idx], axis=1)
         primal = jnp.max(jnp.where(mask[None, :], res, neg_inf), axis=1)
         valid = ok & jnp.all(mask[idx], axis=1)
@@ -125,8 +134,14 @@ def elastic_newton(
         g0 = d @ (u + y)
         hdd = d @ d
 
-        def dphi(t):  # derivative of f(u + t d); continuous, piecewise linear, non-decreasing
-            return g0 + t * hdd + w * jnp.sum(jnp.where(mask, ad * jnp.maximum(az + t * ad, 0), 0))
+        def dphi(
+            t,
+        ):  # derivative of f(u + t d); continuous, piecewise linear, non-decreasing
+            return (
+                g0
+                + t * hdd
+                + w * jnp.sum(jnp.where(mask, ad * jnp.maximum(az + t * ad, 0), 0))
+            )
 
         has_bp = mask & (ad != 0)
         t_bp = -az / jnp.where(has_bp, ad, 1)
@@ -135,7 +150,9 @@ def elastic_newton(
         t_lo = jnp.max(jnp.where(has_bp & (dphi_bp < 0), t_bp, zero), initial=zero)
         # Rows active just to the right of t_lo, decided from the breakpoints (not from a
         # rounded residual), so the row whose breakpoint *is* t_lo is classified exactly.
-        right = mask & jnp.where(ad > 0, t_lo >= t_bp, jnp.where(ad < 0, t_lo < t_bp, az > 0))
+        right = mask & jnp.where(
+            ad > 0, t_lo >= t_bp, jnp.where(ad < 0, t_lo < t_bp, az > 0)
+        )
         slope = hdd + w * jnp.sum(jnp.where(right, ad * ad, 0))
         slope_safe = jnp.where(slope > 0, slope, 1)
         t_star = jnp.where(slope > 0, t_lo - dphi(t_lo) / slope_safe, zero)
@@ -213,7 +230,9 @@ class ActiveSetQP(AbstractQPSolver):
 
     def __check_init__(self):
         if self.method not in ("dual", "enumerate"):
-            raise ValueError(f"`method` must be 'dual' or 'enumerate', got {self.method!r}.")
+            raise ValueError(
+                f"`method` must be 'dual' or 'enumerate', got {self.method!r}."
+            )
 
     def solve(
         self,
@@ -240,16 +259,30 @@ class ActiveSetQP(AbstractQPSolver):
         """
         H, c, A, b, mask = prepare_problem(H, c, A, b, row_mask)
         max_iter = 4 * A.shape[0] + 10 if self.max_iter is None else self.max_iter
-        return _solve_exact(H, c, A, b, mask, self.relax_weight, self.method, max_iter, self.max_relax_iter)
+        return _solve_exact(
+            H,
+            c,
+            A,
+            b,
+            mask,
+            self.relax_weight,
+            self.method,
+            max_iter,
+            self.max_relax_iter,
+        )
 
 
-def _solve_exact(H, c, A, b, mask, relax_weight, method, max_iter, max_relax_iter) -> QPSolution:
+def _solve_exact(
+    H, c, A, b, mask, relax_weight, method, max_iter, max_relax_iter
+) -> QPSolution:
     n, k = H.shape[0], A.shape[0]
     dtype = H.dtype
     W = Whitened(H, c, A, b)
     if k == 0:
         z = W.z_of(jnp.zeros((0,), dtype))
-        return QPSolution(z, jnp.zeros((0,), dtype), QPStatus.solved, jnp.zeros((), dtype))
+        return QPSolution(
+            z, jnp.zeros((0,), dtype), QPStatus.solved, jnp.zeros((), dtype)
+        )
     w = jnp.asarray(relax_weight, dtype=dtype)
     rtol = pivot_rtol(dtype)
     Ms, rs = jax.lax.stop_gradient(W.M), jax.lax.stop_gradient(W.r)
@@ -264,14 +297,22 @@ def _solve_exact(H, c, A, b, mask, relax_weight, method, max_iter, max_relax_ite
         active_exact, feasible, exact_converged = dual_active_set(
             sg(W.V), sg(W.y), Ms, sg(b), mask, gi_tol, max_iter, rtol
         )
-    active_relax, converged = elastic_newton(W, b, mask, w, feasible, max_relax_iter, rtol, tol)
-    sol = finish(W, A, b, mask, w, feasible, active_exact, active_relax, converged, rtol)
+    active_relax, converged = elastic_newton(
+        W, b, mask, w, feasible, max_relax_iter, rtol, tol
+    )
+    sol = finish(
+        W, A, b, mask, w, feasible, active_exact, active_relax, converged, rtol
+    )
     return eqx.tree_at(
-        lambda s: s.status, sol, QPStatus.where(exact_converged, sol.status, QPStatus.max_iter)
+        lambda s: s.status,
+        sol,
+        QPStatus.where(exact_converged, sol.status, QPStatus.max_iter),
     )
 
 
-def finish(W, A, b, mask, w, feasible, active_exact, active_relax, relax_converged, rtol) -> QPSolution:
+def finish(
+    W, A, b, mask, w, feasible, active_exact, active_relax, relax_converged, rtol
+) -> QPSolution:
     """The one differentiable KKT solve on the selected set, and the `QPSolution` around it."""
     k = A.shape[0]
     active = jax.lax.stop_gradient(jnp.where(feasible, active_exact, active_relax))
@@ -279,7 +320,9 @@ def finish(W, A, b, mask, w, feasible, active_exact, active_relax, relax_converg
     D = jnp.where(feasible, jnp.zeros((k,), w.dtype), jnp.broadcast_to(1 / w, (k,)))
     z, lam, _ = kkt_solve(W, active, D, rtol)
     status = QPStatus.where(
-        feasible, QPStatus.solved, QPStatus.where(relax_converged, QPStatus.relaxed, QPStatus.max_iter)
+        feasible,
+        QPStatus.solved,
+        QPStatus.where(relax_converged, QPStatus.relaxed, QPStatus.max_iter),
     )
     viol = jnp.where(feasible, jnp.zeros_like(w), violation_of(A, b, mask, z))
     return QPSolution(z, lam, status, viol)

@@ -26,7 +26,9 @@ class QPStatus(eqx.Enumeration):
         "The QP had no feasible point; the documented relaxation of the solver was solved instead "
         "and `violation` reports how far the original rows are violated."
     )
-    max_iter = "The iterative path did not reach its tolerance within its iteration budget."
+    max_iter = (
+        "The iterative path did not reach its tolerance within its iteration budget."
+    )
 
 
 class QPSolution(eqx.Module):
@@ -76,7 +78,9 @@ def _shape_str(shape: tuple[int, ...]) -> str:
     return "(" + ", ".join(str(s) for s in shape) + (",)" if len(shape) == 1 else ")")
 
 
-def check_qp_shapes(H: ArrayLike, c: ArrayLike, A: ArrayLike, b: ArrayLike, row_mask) -> None:
+def check_qp_shapes(
+    H: ArrayLike, c: ArrayLike, A: ArrayLike, b: ArrayLike, row_mask
+) -> None:
     """Raise `ValueError` naming the argument whose shape does not fit the problem form.
 
     This runs at the Python level (shapes are static, also under `jit` and inside `vmap`), so a
@@ -84,18 +88,28 @@ def check_qp_shapes(H: ArrayLike, c: ArrayLike, A: ArrayLike, b: ArrayLike, row_
     """
     H_shape, c_shape = np.shape(H), np.shape(c)
     if len(H_shape) != 2 or H_shape[0] != H_shape[1]:
-        raise ValueError(f"`H` must be a square matrix of shape (n, n), got {_shape_str(H_shape)}.")
+        raise ValueError(
+            f"`H` must be a square matrix of shape (n, n), got {_shape_str(H_shape)}."
+        )
     n = H_shape[0]
     if n == 0:
-        raise ValueError("`H` must have at least one decision variable, got shape (0, 0).")
+        raise ValueError(
+            "`H` must have at least one decision variable, got shape (0, 0)."
+        )
     if c_shape != (n,):
-        raise ValueError(f"`c` must have shape ({n},) to match `H`, got {_shape_str(c_shape)}.")
+        raise ValueError(
+            f"`c` must have shape ({n},) to match `H`, got {_shape_str(c_shape)}."
+        )
     A_shape = np.shape(A)
     if len(A_shape) != 2 or A_shape[1] != n:
-        raise ValueError(f"`A` must have shape (k, {n}) to match `H`, got {_shape_str(A_shape)}.")
+        raise ValueError(
+            f"`A` must have shape (k, {n}) to match `H`, got {_shape_str(A_shape)}."
+        )
     k = A_shape[0]
     if np.shape(b) != (k,):
-        raise ValueError(f"`b` must have shape ({k},) to match `A`, got {_shape_str(np.shape(b))}.")
+        raise ValueError(
+            f"`b` must have shape ({k},) to match `A`, got {_shape_str(np.shape(b))}."
+        )
     if row_mask is not None and np.shape(row_mask) != (k,):
         raise ValueError(
             f"`row_mask` must have shape ({k},) to match `A`, got {_shape_str(np.shape(row_mask))}."
@@ -116,7 +130,11 @@ def prepare_problem(H, c, A, b, row_mask):
         dtype = jnp.asarray(0.0).dtype  # default float of the current x64 setting
     H, c, A, b = (jnp.asarray(x, dtype=dtype) for x in (H, c, A, b))
     k = A.shape[0]
-    mask = jnp.ones((k,), dtype=bool) if row_mask is None else jnp.asarray(row_mask, dtype=bool)
+    mask = (
+        jnp.ones((k,), dtype=bool)
+        if row_mask is None
+        else jnp.asarray(row_mask, dtype=bool)
+    )
     # b_i = +inf is the natural way to write "no bound"; such a row can never be active.
     mask = mask & (b < jnp.inf)
     A = jnp.where(mask[:, None], A, 0)

@@ -69,11 +69,15 @@ def intersect_intervals(
     Returns:
         `(lower, upper, relaxed)` where `relaxed` is True when the intersection was empty.
     """
-    hl, hu, sl, su = (jnp.asarray(x) for x in (hard_lower, hard_upper, soft_lower, soft_upper))
+    hl, hu, sl, su = (
+        jnp.asarray(x) for x in (hard_lower, hard_upper, soft_lower, soft_upper)
+    )
     lo, up = jnp.maximum(hl, sl), jnp.minimum(hu, su)
     relaxed = lo > up
     # Midpoint only where it is used: with infinite soft ends it would be inf - inf = NaN.
-    mid = jnp.where(relaxed, 0.5 * (jnp.where(relaxed, sl, 0) + jnp.where(relaxed, su, 0)), 0)
+    mid = jnp.where(
+        relaxed, 0.5 * (jnp.where(relaxed, sl, 0) + jnp.where(relaxed, su, 0)), 0
+    )
     p = jnp.clip(mid, hl, hu)
     return jnp.where(relaxed, p, lo), jnp.where(relaxed, p, up), relaxed
 
@@ -122,14 +126,25 @@ def solve_scalar_slack_qp(
         format as `ActiveSetQP` on the standard-form problem. Differentiable in every argument.
     """
     psi0, psi1, l, lower, upper = (
-        jnp.asarray(x) for x in jnp.broadcast_arrays(psi0, psi1, slack_weight, lower, upper)
+        jnp.asarray(x)
+        for x in jnp.broadcast_arrays(psi0, psi1, slack_weight, lower, upper)
     )
     dtype = jnp.result_type(psi0, psi1, l, lower, upper)
     if not jnp.issubdtype(dtype, jnp.floating):
         dtype = jnp.asarray(0.0).dtype
-    psi0, psi1, l, lower, upper = (x.astype(dtype) for x in (psi0, psi1, l, lower, upper))
-    hl = jnp.full_like(lower, -jnp.inf) if hard_lower is None else jnp.asarray(hard_lower, dtype)
-    hu = jnp.full_like(upper, jnp.inf) if hard_upper is None else jnp.asarray(hard_upper, dtype)
+    psi0, psi1, l, lower, upper = (
+        x.astype(dtype) for x in (psi0, psi1, l, lower, upper)
+    )
+    hl = (
+        jnp.full_like(lower, -jnp.inf)
+        if hard_lower is None
+        else jnp.asarray(hard_lower, dtype)
+    )
+    hu = (
+        jnp.full_like(upper, jnp.inf)
+        if hard_upper is None
+        else jnp.asarray(hard_upper, dtype)
+    )
     lo, up, relaxed = intersect_intervals(hl, hu, lower, upper)
 
     zero = jnp.zeros_like(psi0)
@@ -165,15 +180,21 @@ def scalar_slack_standard_form(
     slack_weight: Float[ArrayLike, ""],
     lower: Float[ArrayLike, ""],
     upper: Float[ArrayLike, ""],
-) -> tuple[Float[Array, "2 2"], Float[Array, " 2"], Float[Array, "3 2"], Float[Array, " 3"]]:
+) -> tuple[
+    Float[Array, "2 2"], Float[Array, " 2"], Float[Array, "3 2"], Float[Array, " 3"]
+]:
     r"""The same QP in the standard form $(H, c, A, b)$ of `solve_qp`, rows `[CLF, lower, upper]`.
 
     Infinite bounds give $b_i = \pm\infty$; a $+\infty$ entry of `b` is an absent row for
     `ActiveSetQP` (a $-\infty$ lower bound becomes $b = +\infty$).
     """
-    psi0, psi1, l, lower, upper = jnp.broadcast_arrays(psi0, psi1, slack_weight, lower, upper)
+    psi0, psi1, l, lower, upper = jnp.broadcast_arrays(
+        psi0, psi1, slack_weight, lower, upper
+    )
     zero, one = jnp.zeros_like(psi0), jnp.ones_like(psi0)
     H = jnp.stack([jnp.stack([2 * one, zero]), jnp.stack([zero, 2 * l])])
-    A = jnp.stack([jnp.stack([psi1, -one]), jnp.stack([-one, zero]), jnp.stack([one, zero])])
+    A = jnp.stack(
+        [jnp.stack([psi1, -one]), jnp.stack([-one, zero]), jnp.stack([one, zero])]
+    )
     b = jnp.stack([-psi0, -lower, upper])
     return H, jnp.zeros_like(H[0]), A, b

@@ -29,17 +29,22 @@ def cholesky_unrolled(H: Float[Array, "*batch n n"]) -> list[list[Array]]:
     n = H.shape[-1]
     L: list[list[Array]] = [[None] * n for _ in range(n)]  # type: ignore[list-item]
     for j in range(n):
-        d = H[..., j, j] - sum((L[j][p] ** 2 for p in range(j)), start=jnp.zeros_like(H[..., 0, 0]))
+        d = H[..., j, j] - sum(
+            (L[j][p] ** 2 for p in range(j)), start=jnp.zeros_like(H[..., 0, 0])
+        )
         L[j][j] = jnp.sqrt(d)
         for i in range(j + 1, n):
             s = H[..., i, j] - sum(
-                (L[i][p] * L[j][p] for p in range(j)), start=jnp.zeros_like(H[..., 0, 0])
+                (L[i][p] * L[j][p] for p in range(j)),
+                start=jnp.zeros_like(H[..., 0, 0]),
             )
             L[i][j] = s / L[j][j]
     return L
 
 
-def forward_sub(L: list[list[Array]], B: Float[Array, "*batch n m"]) -> Float[Array, "*batch n m"]:
+def forward_sub(
+    L: list[list[Array]], B: Float[Array, "*batch n m"]
+) -> Float[Array, "*batch n m"]:
     r"""$L^{-1} B$ for the unrolled lower factor `L` (rows of `B` along axis -2)."""
     n = len(L)
     rows = []
@@ -51,7 +56,9 @@ def forward_sub(L: list[list[Array]], B: Float[Array, "*batch n m"]) -> Float[Ar
     return jnp.stack(rows, axis=-2)
 
 
-def backward_sub_t(L: list[list[Array]], B: Float[Array, "*batch n"]) -> Float[Array, "*batch n"]:
+def backward_sub_t(
+    L: list[list[Array]], B: Float[Array, "*batch n"]
+) -> Float[Array, "*batch n"]:
     r"""$L^{-\top} B$ for the unrolled lower factor `L` and a vector `B`."""
     n = len(L)
     x: list[Array] = [None] * n  # type: ignore[list-item]
@@ -64,7 +71,7 @@ def backward_sub_t(L: list[list[Array]], B: Float[Array, "*batch n"]) -> Float[A
 
 
 def _ldl_core(get_M, get_r, m: int, rtol: float):
-    """Unrolled $LDL^\top$ solve on entry getters; shared by both memory layouts below."""
+    r"""Unrolled $LDL^\top$ solve on entry getters; shared by both memory layouts below."""
     one = jnp.ones_like(get_M(0, 0))
     ok = jnp.ones(one.shape, dtype=bool)
     Lf: list[list[Array]] = [[None] * m for _ in range(m)]  # type: ignore[list-item]
@@ -117,8 +124,8 @@ def ldl_solve(
 
 
 def ldl_solve_lead(
-    M: Float[Array, "m m *batch"], r: Float[Array, "m *batch"], rtol: float
-) -> tuple[Float[Array, "m *batch"], Bool[Array, "*batch"]]:
+    M: Float[Array, " m m *batch"], r: Float[Array, " m *batch"], rtol: float
+) -> tuple[Float[Array, " m *batch"], Bool[Array, " *batch"]]:
     """`ldl_solve` with the matrix axes *leading* (batch axes last, contiguous: see `_select.py`)."""
     m = M.shape[0]
     x, ok = _ldl_core(lambda i, j: M[i, j], lambda i: r[i], m, rtol)
@@ -126,7 +133,7 @@ def ldl_solve_lead(
 
 
 def pivot_rtol(dtype) -> float:
-    """Relative pivot threshold of `ldl_solve`: $\\varepsilon^{3/4}$ (2e-12 in float64, 6e-6 in float32)."""
+    r"""Relative pivot threshold of `ldl_solve`: $\varepsilon^{3/4}$ (2e-12 in float64, 6e-6 in float32)."""
     return float(jnp.finfo(dtype).eps) ** 0.75
 
 
@@ -166,7 +173,9 @@ class Whitened:
 
 
 def masked_system(
-    M: Float[Array, "*batch k k"], D: Float[Array, "*batch k"], active: Bool[Array, "*batch k"]
+    M: Float[Array, "*batch k k"],
+    D: Float[Array, "*batch k"],
+    active: Bool[Array, "*batch k"],
 ) -> Float[Array, "*batch k k"]:
     r"""Fixed-size system of an active set: $(M + \mathrm{diag}\,D)_{SS}$ on $S$, identity elsewhere.
 

@@ -79,7 +79,9 @@ class ProjectedGradientQP(AbstractQPSolver):
         W = Whitened(H, c, A, b)
         if k == 0:
             z = W.z_of(jnp.zeros((0,), dtype))
-            return QPSolution(z, jnp.zeros((0,), dtype), QPStatus.solved, jnp.zeros((), dtype))
+            return QPSolution(
+                z, jnp.zeros((0,), dtype), QPStatus.solved, jnp.zeros((), dtype)
+            )
         w = jnp.asarray(self.relax_weight, dtype=dtype)
         rtol = pivot_rtol(dtype)
         sg = jax.lax.stop_gradient
@@ -110,8 +112,12 @@ class ProjectedGradientQP(AbstractQPSolver):
             & (At_delta <= self.infeas_tol * Vn * dn)
             & (bt_delta <= -self.infeas_tol * b_scale * dn)
         )
-        active_relax, converged = elastic_newton(W, b, mask, w, ~infeasible, self.max_relax_iter, rtol, tol)
-        sol = finish(W, A, b, mask, w, ~infeasible, active, active_relax, converged, rtol)
+        active_relax, converged = elastic_newton(
+            W, b, mask, w, ~infeasible, self.max_relax_iter, rtol, tol
+        )
+        sol = finish(
+            W, A, b, mask, w, ~infeasible, active, active_relax, converged, rtol
+        )
         # finish() calls a non-relaxed result `solved`; it is only that when the polish passed.
         status = QPStatus.where(solved | infeasible, sol.status, QPStatus.max_iter)
         # A singular polished set (degenerate rows) gives no usable z: fall back to the iterate.
@@ -125,7 +131,10 @@ class ProjectedGradientQP(AbstractQPSolver):
 
 
 def _fista(
-    M: Float[Array, "k k"], r: Float[Array, " k"], mask: Bool[Array, " k"], num_iters: int
+    M: Float[Array, "k k"],
+    r: Float[Array, " k"],
+    mask: Bool[Array, " k"],
+    num_iters: int,
 ) -> tuple[Float[Array, " k"], Float[Array, " k"]]:
     r"""FISTA with adaptive restart on $\min_{\lambda\ge0,\ \lambda_{\bar{\text{mask}}} = 0} \tfrac12\lambda^\top M\lambda - r^\top\lambda$.
 

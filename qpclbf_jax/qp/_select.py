@@ -23,7 +23,9 @@ def _usum(x: Array, axis: int) -> Array:
     XLA:CPU lowers a reduction over a non-minor axis to a slow loop (3 ms for a (4, 8, 10^4)
     array, against 0.2 ms for the unrolled adds, which fuse with their producers).
     """
-    parts = [jax.lax.index_in_dim(x, i, axis, keepdims=False) for i in range(x.shape[axis])]
+    parts = [
+        jax.lax.index_in_dim(x, i, axis, keepdims=False) for i in range(x.shape[axis])
+    ]
     return functools.reduce(jnp.add, parts)
 
 
@@ -55,14 +57,18 @@ def _gi_native(V, y, M, b, mask, tol, max_iter: int, rtol: float):
         # Row-wise scale of the residual, 1 + |b_i| + |V_i| |u|: the rounding error of a_i^T z - b_i
         # is proportional to it, so `tol` is relative to it (not to the far-away z_u).
         row_scale = 1 + jnp.abs(b) + Vnorm * jnp.sqrt(_usum(u * u, 0))[None]
-        in_S = functools.reduce(jnp.logical_or, [used[s][None] & (srow[s][None] == rows) for s in range(m)])
+        in_S = functools.reduce(
+            jnp.logical_or, [used[s][None] & (srow[s][None] == rows) for s in range(m)]
+        )
         viol = jnp.where(mask & ~in_S, res / row_scale, -jnp.inf)
         need_new = p < 0
         p = jnp.where(need_new, jnp.argmax(viol, axis=0).astype(jnp.int32), p)
         lam_p = jnp.where(need_new, zero, lam_p)
         e_p = rows == p[None]
         done_now = need_new & (jnp.max(viol, axis=0) <= tol)
-        Vp = _usum(jnp.where(e_p[None], V, 0), 1)  # column p of V without a gather, (n, *B)
+        Vp = _usum(
+            jnp.where(e_p[None], V, 0), 1
+        )  # column p of V without a gather, (n, *B)
         s_p = _usum(jnp.where(e_p, res, 0), 0)
         Mpp = _usum(Vp * Vp, 0)
         # Gram matrix of the used slots (identity on free slots) and the right-hand side V_S^T V_p.
@@ -126,22 +132,28 @@ def _gi_native(V, y, M, b, mask, tol, max_iter: int, rtol: float):
     )
     out = jax.lax.while_loop(cond, body, init)
     _, _, used, srow, _, _, _, done, infeasible, _ = out
-    S = functools.reduce(jnp.logical_or, [used[s][None] & (srow[s][None] == rows) for s in range(m)])
+    S = functools.reduce(
+        jnp.logical_or, [used[s][None] & (srow[s][None] == rows) for s in range(m)]
+    )
     return S, ~infeasible, done | infeasible
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _gi_select(max_iter: int, rtol: float):
     @custom_vmap
     def select(V, y, M, b, mask, tol):
-        out = _gi_native(*(x[..., None] for x in (V, y, M, b, mask, tol)), max_iter, rtol)
+        out = _gi_native(
+            *(x[..., None] for x in (V, y, M, b, mask, tol)), max_iter, rtol
+        )
         return tuple(o[..., 0] for o in out)
 
     @select.def_vmap
     def _rule(axis_size, in_batched, V, y, M, b, mask, tol):
         args = [
-            jnp.moveaxis(x, 0, -1) if batched else jnp.broadcast_to(x[..., None], x.shape + (axis_size,))
-            for x, batched in zip((V, y, M, b, mask, tol), in_batched)
+            jnp.moveaxis(x, 0, -1)
+            if batched
+            else jnp.broadcast_to(x[..., None], x.shape + (axis_size,))
+            for x, batched in zip((V, y, M, b, mask, tol), in_batched, strict=True)
         ]
         out = _gi_native(*args, max_iter, rtol)
         return tuple(jnp.moveaxis(o, -1, 0) for o in out), (True, True, True)

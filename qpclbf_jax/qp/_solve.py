@@ -1,6 +1,6 @@
 """`solve_qp`: the entry point every controller calls."""
 
-from jaxtyping import Array, ArrayLike, Bool, Float
+from jaxtyping import ArrayLike, Bool, Float
 
 from ._active_set import ActiveSetQP
 from ._base import AbstractQPSolver, QPSolution, check_qp_shapes
