@@ -16,7 +16,6 @@ evaluation, as the proof requires. The acceleration at a recorded point comes fr
 """
 
 import equinox as eqx
-
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 

@@ -108,7 +108,6 @@ def _rel(a, b):
 @register_claims("e2.1-arclf-nominal")
 def _e2_1(scenario, output):
     import jax
-    import jax.numpy as jnp
 
     claims = []
     thesis = scenario.thesis

@@ -17,12 +17,12 @@ A scenario file has these tables (unknown tables or fields are errors):
 Plant and controller types are registered by the chapter modules (see `_registry.py`).
 """
 
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import tomllib
 
 from ._registry import CONTROLLERS, PLANTS, REQUIRED, RUNNERS, Field, check_field, check_table, fail
 
