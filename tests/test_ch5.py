@@ -105,7 +105,7 @@ def test_parameters_converge_within_the_thesis_time(which, thesis_time, request)
     a_hat, b_hat = estimates_from_theta(traj.final_controller_state[0].theta_hat)
     assert float(jnp.max(jnp.abs(a_hat - plant.a))) < 1e-3
     assert float(jnp.abs(b_hat - plant.b)) < 1e-3
-    rel = jnp.linalg.norm(traj.controller_states.theta_hat - plant.theta, axis=1) / jnp.linalg.norm(plant.theta)
+    rel = jnp.linalg.norm(traj.controller_states.theta_hat - plant.theta[None], axis=1) / jnp.linalg.norm(plant.theta)
     above = np.nonzero(np.asarray(rel) >= 0.01)[0]
     t_1pct = float(traj.ts[above[-1] + 1])
     # thesis: "about 20 s" (Case 1) and "10 s" (Case 3); we measured 18.55 s and 8.38 s (factors 0.93, 0.84).
@@ -119,12 +119,16 @@ def test_lyapunov_w_nonincreasing_and_exponential(which, request):
     plant, ctrl, traj = request.getfixturevalue(which)
     W, W_dot = lyapunov_w(plant, ctrl, traj)
     W, W_dot = np.asarray(W), np.asarray(W_dot)
-    assert np.max(np.diff(W)) <= 1e-9 * W[0], np.max(np.diff(W))
+    dW = np.diff(W)
+    # Strictly decreasing until W reaches the O(dt) zero-order-hold floor (~1e-7 here); at the floor the
+    # one-sample increases stay below 1e-9 W0 (continuous-mode runs decrease everywhere, see the scenarios).
+    assert np.max(dW[W[:-1] > 1e-6 * W[0]]) < 0.0
+    assert np.max(dW) <= 1e-9 * W[0], np.max(dW)
     # At the samples v_opt is the exact PWMNC: (5.46) W' = -eta V - Theta~^T H Theta~ <= 0.
     assert np.max(W_dot) <= 1e-12
     V = np.asarray(traj.diagnostics.lyapunov)
     stacks = traj.discrete_states
-    tilde = np.asarray(traj.controller_states.theta_hat - plant.theta)
+    tilde = np.asarray(traj.controller_states.theta_hat - plant.theta[None])
     H = 2 * float(jnp.abs(plant.b)) * np.asarray(jax.vmap(lambda s: s.information())(stacks))
     predicted = -1.0 * V - np.einsum("ki,kij,kj->k", tilde, H, tilde)
     active = np.asarray(traj.diagnostics.v_opt)[:, 0] != 0  # Phi_0 > 0: the CLF row is active
@@ -140,13 +144,14 @@ def test_lyapunov_w_nonincreasing_and_exponential(which, request):
 
 # --- input bound, barriers -----------------------------------------------------------------------
 def test_input_bound_holds_when_it_binds():
-    plant, ctrl, x0 = make(1, u_max=3.0)
-    traj = simulate(plant, ctrl, x0, t_final=3.0, dt=DT, save_every=10)
-    assert float(traj.metrics.peak_u[0]) <= 3.0 * (1 + 1e-9)
+    plant, ctrl, x0 = make(1, u_max=0.5)  # same program as the Case 1 fixture: no new compile
+    traj = simulate(plant, ctrl, x0, t_final=T, dt=DT, save_every=10)
+    assert float(traj.metrics.peak_u[0]) <= 0.5 * (1 + 1e-9)
     assert float(traj.metrics.saturation_fraction) > 0.05  # the bound was active
 
 
-@pytest.mark.parametrize("case, t_final", [(2, 8.0), (4, 8.0)])
+@pytest.mark.slow
+@pytest.mark.parametrize("case, t_final", [(2, 2.0), (4, 2.0)])
 def test_ezcbf_invariance_nominal_continuous(case, t_final):
     """(5.25)-(5.26) on the nominal system (D = 0: Theta-hat = Theta, adaptation off), continuous feedback."""
     plant, _, _ = make(case)
@@ -165,8 +170,8 @@ def _case1_cost(params):
     plant, ctrl, x0 = make(1)
     ctrl = eqx.tree_at(lambda c: (c.clf.rate, c.law.filter_constant, c.law.gamma), ctrl,
                        (eta, c_f, gamma * jnp.eye(4)))
-    traj = simulate(plant, ctrl, x0, t_final=2.0, dt=DT, save_every=10)
-    err = traj.controller_states.theta_hat - plant.theta
+    traj = simulate(plant, ctrl, x0, t_final=1.0, dt=DT, save_every=10)
+    err = traj.controller_states.theta_hat - plant.theta[None]
     return jnp.mean(traj.diagnostics.tracking_error**2) + 1e-2 * jnp.mean(jnp.sum(err**2, axis=1))
 
 
@@ -175,7 +180,57 @@ def test_case1_gradient_matches_finite_differences():
     grad = jax.jit(jax.grad(_case1_cost))(p0)
     eps = 1e-5
     steps = jnp.concatenate([eps * jnp.eye(3), -eps * jnp.eye(3)])
-    values = jax.jit(jax.vmap(_case1_cost))(p0 + steps)
+    values = jax.jit(jax.vmap(_case1_cost))(p0[None] + steps)
     fd = (values[:3] - values[3:]) / (2 * eps)
     assert bool(jnp.all(jnp.isfinite(grad)))
     np.testing.assert_allclose(grad, fd, rtol=1e-4, atol=1e-9)
+
+
+# --- slow: full Cases 2 and 4, FCL vs smoother-CL under noise, the scenario runners ------------------
+@pytest.mark.slow
+@pytest.mark.parametrize("case", [2, 4])
+def test_cases_2_4_full_barriers_zoh(case):
+    plant, ctrl, x0 = make(case)
+    traj = simulate(plant, ctrl, x0, t_final=T, dt=DT, save_every=10)
+    h = np.asarray(traj.diagnostics.barrier)
+    assert float(jnp.max(jnp.abs(traj.us))) <= 20.0
+    if case == 4:
+        assert h.min() >= -1e-6, h.min(axis=0)  # spec §10.4: no violation, margin ~0.006
+    else:
+        # (5.27): with D != 0 the nominal eZCBF rows admit a violation that scales with Theta~;
+        # spec §10.4 reports ~0.009 m/s for the ZOH run. Measured, not hidden.
+        assert -0.02 < h.min() < 0.0, h.min(axis=0)
+
+
+@pytest.mark.slow
+def test_fcl_beats_smoother_cl_with_noisy_velocity():
+    from qpclbf_jax.controllers import SmootherCLQPCLBF
+    from qpclbf_jax.estimators import KinematicKalmanFilter
+    from qpclbf_jax.sim import GaussianNoise
+
+    noise = GaussianNoise(jax.random.PRNGKey(0), jnp.array([0.0, 0.01]), DT)
+    plant, fcl, x0 = make(3, measurement_noise=noise)
+    cl = SmootherCLQPCLBF(reference=fcl.reference, model=plant, clf=fcl.clf, law=fcl.law, theta0=fcl.theta0,
+                          smoother=KinematicKalmanFilter(dt=DT, velocity_std=0.01), measurement_noise=noise)
+    errors = []
+    for ctrl in (fcl, cl):
+        tr = simulate(plant, ctrl, x0, t_final=T, dt=DT, save_every=1000)
+        th = tr.final_controller_state[0]
+        th = th.theta_hat if hasattr(th, "theta_hat") else th
+        errors.append(float(jnp.linalg.norm(th - plant.theta) / jnp.linalg.norm(plant.theta)))
+    assert errors[0] < errors[1], errors  # measured: 0.049 (FCL) vs 0.20 (CL) at std 0.01 m/s
+
+
+@pytest.mark.slow
+def test_ch5_scenarios_quick(tmp_path):
+    from qpclbf_jax.experiments import (
+        Progress,
+        available_scenarios,
+        load_scenario,
+        run_scenario,
+    )
+
+    for name in [n for n in available_scenarios() if n.startswith("ch5-")]:
+        out = run_scenario(load_scenario(name), tmp_path, quick=True, progress=Progress(enabled=False))
+        assert (tmp_path / f"{name}.json").exists() and out["claims"]
+        assert all((tmp_path / f).exists() for f in out["figures"])

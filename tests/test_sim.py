@@ -203,3 +203,26 @@ def test_every_exported_name_has_a_docstring():
             if callable(obj) and not (obj.__doc__ or "").strip():
                 missing.append(f"{module.__name__}.{name}")
     assert not missing, missing
+
+
+def test_measurement_noise_reaches_sample_and_rate():
+    from qpclbf_jax.controllers import AbstractController, Diagnostics
+    from qpclbf_jax.sim import SinusoidDisturbance
+
+    class Recorder(AbstractController):
+        def init(self, t0, x0):
+            return jnp.zeros(2), ()
+
+        def sample(self, t, x, continuous, discrete):
+            z = jnp.zeros(1)
+            diag = Diagnostics(x[:1], x[1:], jnp.sum(x), z, z[0], jnp.asarray(0), jnp.zeros((0,)), jnp.ones(1))
+            return jnp.zeros(1), discrete, diag
+
+        def rate(self, t, x, u, continuous, discrete):
+            return x  # ∫ x_meas dt
+
+    noise = SinusoidDisturbance(jnp.array([0.0, 0.0]), jnp.array([1.0, 1.0]), offset=jnp.array([1.0, -2.0]))
+    traj = simulate(InvertedPendulum(), Recorder(), jnp.zeros(2), t_final=1.0, dt=1e-3, measurement_noise=noise)
+    # The plant stays at rest (u = 0, x = 0 is an equilibrium); the controller integrates the offset.
+    np.testing.assert_allclose(np.asarray(traj.final_controller_state[0]), [1.0, -2.0], rtol=1e-9)
+    np.testing.assert_allclose(np.asarray(traj.diagnostics.tracking_error[:, 0]), 1.0)

@@ -2,10 +2,7 @@
 
 from ._base import AbstractController as AbstractController, Diagnostics as Diagnostics
 from ._baselines_ch2 import QPCLBF as QPCLBF, QPCLF as QPCLF
-from ._qp_arclf import QPARCLF as QPARCLF, cl_lyapunov as cl_lyapunov
-from ._qp_arclbf import QPARCLBF as QPARCLBF
-from ._qp_irclf import QPIRCLF as QPIRCLF, ActiveSpaceState as ActiveSpaceState, error_state_clf as error_state_clf
-from ._qp_rclf_ch3 import AdaptiveQPRCLF as AdaptiveQPRCLF, QPRCLF as QPRCLF
+from ._cl_qp_clbf_ch5 import CLDiscreteState as CLDiscreteState, SmootherCLQPCLBF as SmootherCLQPCLBF
 from ._fcl_qp_clbf import (
     FCLQPCLBF as FCLQPCLBF,
     FCLState as FCLState,
@@ -14,4 +11,7 @@ from ._fcl_qp_clbf import (
     theorem7_rate as theorem7_rate,
     theta_from_estimates as theta_from_estimates,
 )
-from ._cl_qp_clbf_ch5 import CLDiscreteState as CLDiscreteState, SmootherCLQPCLBF as SmootherCLQPCLBF
+from ._qp_arclbf import QPARCLBF as QPARCLBF
+from ._qp_arclf import QPARCLF as QPARCLF, cl_lyapunov as cl_lyapunov
+from ._qp_irclf import QPIRCLF as QPIRCLF, ActiveSpaceState as ActiveSpaceState, error_state_clf as error_state_clf
+from ._qp_rclf_ch3 import QPRCLF as QPRCLF, AdaptiveQPRCLF as AdaptiveQPRCLF

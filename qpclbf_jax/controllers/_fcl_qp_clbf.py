@@ -143,7 +143,7 @@ class _Ch5Outer(eqx.Module):
         return u, v, rho, status, V, h, xi, x_d_n, basis, gain
 
     def diagnostics(self, xi, V, v, rho, status, h):
-        """Diagnostics with the library's sign convention $e = y_d - y$ (so `tracking_error` $= -\\xi_1$)."""
+        r"""Diagnostics with the library's sign convention $e = y_d - y$ (so `tracking_error` $= -\xi_1$)."""
         n = xi.shape[0]
         rate = -xi[1:2] if n >= 2 else jnp.zeros((1,), xi.dtype)  # n = 1: de/dt is not measured
         return Diagnostics(
@@ -315,10 +315,12 @@ def lyapunov_w(plant: AbstractIsolatedPlant, controller, trajectory):
         derivs = controller.reference.derivatives(t, n)
         Xd_dot = jnp.stack([d[0] for d in derivs[1:n + 1]]).astype(x.dtype)
         xi_dot = plant.vector_field(t, x, u, jnp.zeros((1,), x.dtype)) - Xd_dot
-        tilde = cont.theta_hat - theta
+        fcl = isinstance(cont, FCLState)
+        tilde = (cont.theta_hat if fcl else cont) - theta
         gi_tilde = jnp.linalg.solve(gamma, tilde)
         W = xi @ P @ xi + abs_b * tilde @ gi_tilde
-        theta_dot = controller.rate(t, x, u, cont, disc).theta_hat if isinstance(cont, FCLState) else controller.rate(t, x, u, cont, disc)
+        theta_dot = controller.rate(t, x, u, cont, disc)
+        theta_dot = theta_dot.theta_hat if fcl else theta_dot
         W_dot = 2 * xi @ P @ xi_dot + 2 * abs_b * gi_tilde @ theta_dot
         return W, W_dot
 

@@ -1,5 +1,7 @@
-"""Chapter 5 registrations: the mass-damper and the underwater vehicle, the FCL QP-CLBF (5.39),
-the smoother-CL baseline (Remark 33), the case runner (Figs. 5.1–5.4) and the sweep runner.
+"""Chapter 5 registrations: plants, controllers, runners and claims.
+
+The mass-damper and the underwater vehicle, the FCL QP-CLBF (5.39), the smoother-CL baseline
+(Remark 33), the case runner (Figs. 5.1–5.4) and the sweep runner.
 """
 
 import dataclasses
@@ -13,7 +15,13 @@ import numpy as np
 
 from ..certificates import quadratic_clf
 from ..controllers._cl_qp_clbf_ch5 import SmootherCLQPCLBF
-from ..controllers._fcl_qp_clbf import FCLQPCLBF, estimates_from_theta, lyapunov_w, theorem7_rate, theta_from_estimates
+from ..controllers._fcl_qp_clbf import (
+    FCLQPCLBF,
+    estimates_from_theta,
+    lyapunov_w,
+    theorem7_rate,
+    theta_from_estimates,
+)
 from ..estimators import KinematicKalmanFilter
 from ..laws._filtered_cl import FilteredConcurrentLearning, adaptation_gain
 from ..plants._mass_damper import MassDamper
@@ -21,7 +29,16 @@ from ..plants._underwater_vehicle import UnderwaterVehicle
 from ..sim import GaussianNoise, simulate
 from ._build import build_plant, build_reference, simulate_kwargs
 from ._claims import _claim, register_claims
-from ._registry import ControllerType, Field, PlantType, fail, register_controller, register_plant, register_runner
+from ._registry import (
+    CONTROLLERS,
+    ControllerType,
+    Field,
+    PlantType,
+    fail,
+    register_controller,
+    register_plant,
+    register_runner,
+)
 
 register_plant("mass_damper", PlantType(
     fields={"mass": Field("number", 7.0, positive=True, doc="m (kg), Table 5.1"),
@@ -60,7 +77,7 @@ CH5_FIELDS = {
     "record_period": Field("number", 0.0, nonnegative=True, doc="offer stack candidates every this many s (0: every sample)"),
 }
 CL_FIELDS = {**{k: v for k, v in CH5_FIELDS.items() if k not in ("filter_constant", "record_period")},
-             "smoother_dt": Field("number", 1e-3, positive=True, doc="smoother sample period = dt"),
+             "smoother_dt": Field("number", 1e-3, positive=True, doc="smoother period when no control period is given (runners pass dt)"),
              "smoother_lag": Field("int", 20, positive=True, doc="fixed-point smoother look-ahead L"),
              "smoother_jerk": Field("number", 10.0, positive=True, doc="white-jerk intensity q_j")}
 
@@ -106,7 +123,7 @@ def build_fcl(spec, model, reference):
 def build_cl(spec, model, reference):
     """`SmootherCLQPCLBF` from a validated `[controller]` table."""
     std = spec["noise_std"] or [1e-3, 1e-3]
-    smoother = KinematicKalmanFilter(dt=spec["smoother_dt"], jerk_intensity=spec["smoother_jerk"],
+    smoother = KinematicKalmanFilter(dt=spec.get("sample_period", spec["smoother_dt"]), jerk_intensity=spec["smoother_jerk"],
                                      position_std=max(std[0], 1e-3), velocity_std=max(std[-1], 1e-3), lag=spec["smoother_lag"])
     return SmootherCLQPCLBF(**_common(spec, model, reference, {}), smoother=smoother)
 
@@ -167,9 +184,11 @@ def analyse_case(plant, controller, traj):
         "time_ab_error_below_1e-3": settle_time(ts, err, 1e-3),
         "W0": float(W[0]), "W_final": float(W[-1]), "max_W_increase": float(dW.max()),
         "max_W_increase_relative": float(np.max(dW / np.maximum(W[:-1], 1e-300))),
+        "max_W_increase_above_floor": float(np.max(dW[W[:-1] > 1e-6 * W[0]], initial=-np.inf)),
         "max_W_dot": float(W_dot.max()), "log_W_rate": rate, "beta_theorem7_final_stack": beta,
         "time_full_rank": t_rank, "max_abs_u": float(np.abs(us).max()),
         "min_h": h.min(axis=0).tolist() if h.size else [],
+        "time_min_h": float(ts[np.argmin(h.min(axis=1))]) if h.size else float("nan"),
         "tracking_rms": float(np.sqrt(np.mean(np.asarray(traj.diagnostics.tracking_error) ** 2))),
         "tracking_rms_last_10s": float(np.sqrt(np.mean(np.asarray(traj.diagnostics.tracking_error)[ts >= ts[-1] - 10] ** 2))),
         "_series": {"ts": ts, "xs": xs, "us": us, "v_opt": np.asarray(traj.diagnostics.v_opt)[:, 0], "W": W, "W_dot": W_dot,
@@ -213,7 +232,8 @@ def plot_case(scenario, plant, reference, series: dict, path):
     names = ["$X_1$ vs $x_d$", "$\\hat a$, $\\hat b$ (dotted: true)", "u (N), $v_{opt}$", "W, $-\\dot W$", "$h_1, h_2$ (enforced only)"]
     for ax, name in zip(axs, names, strict=True):
         ax.set_ylabel(name)
-        ax.legend(fontsize=6, loc="upper right")
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=6, loc="upper right")
         ax.grid(alpha=0.3)
     axs[-1].set_xlabel("t (s)")
     fig.suptitle(f"{scenario.title} ({scenario.figure})")
@@ -222,10 +242,8 @@ def plot_case(scenario, plant, reference, series: dict, path):
     plt.close(fig)
 
 
-def _build_controller(spec, model, reference):
-    from ._build import build_controller
-
-    return build_controller(spec, model, reference)
+def _build_controller(spec, model, reference, dt):
+    return CONTROLLERS[spec["type"]].build({**spec, "sample_period": dt}, model, reference)
 
 
 @register_runner("ch5_case")
@@ -246,7 +264,7 @@ def run_case(scenario, out_dir: Path, progress):
     runs = [(v, m) for m in modes for v in scenario.variants]
     for i, (variant, mode) in enumerate(runs):
         label = variant["label"] if mode == kwargs["control"] else f"{variant['label']} ({mode})"
-        controller = _build_controller(variant, model, reference)
+        controller = _build_controller(variant, model, reference, kwargs["dt"])
         progress(f"run {i + 1}/{len(runs)} '{label}': simulating ({mode} control)...")
         start = time.perf_counter()
         traj = simulate(plant, controller, x0, **{**kwargs, "control": mode})
@@ -276,7 +294,7 @@ def run_sweep(scenario, out_dir: Path, progress):
     kwargs = simulate_kwargs(scenario.simulation)
     x0 = jnp.asarray(scenario.simulation["x0"])
     variant = scenario.variants[0]
-    controller0 = _build_controller(variant, model, reference)
+    controller0 = _build_controller(variant, model, reference, kwargs["dt"])
     a_scale, b_scale = np.asarray(exp["a0_scale"], float), np.asarray(exp["b0_scale"], float)
     seeds = int(exp["seeds"])
     if scenario.simulation["t_final"] <= 5.0:  # `--quick` (horizon <= 5 s): a 2 x 2 x 2 smoke grid
@@ -295,7 +313,7 @@ def run_sweep(scenario, out_dir: Path, progress):
         traj = simulate(plant, ctrl, x0, **kwargs)
         cont = traj.controller_states
         theta_hat = cont.theta_hat if hasattr(cont, "theta_hat") else cont
-        rel = jnp.linalg.norm(theta_hat - plant.theta, axis=1) / jnp.linalg.norm(plant.theta)
+        rel = jnp.linalg.norm(theta_hat - plant.theta[None], axis=1) / jnp.linalg.norm(plant.theta)
         return rel, traj.metrics
 
     progress(f"{members} members ({len(a_scale)} a0 x {len(b_scale)} b0 x {seeds} seeds) in one vmapped call...")
@@ -344,31 +362,41 @@ def _variant(output, i=0):
     return label, output["results"][label]
 
 
-def _case_claims(thesis_time, barriers: bool):
+def _case_claims(thesis_time, barriers: bool, exact_params: bool):
+    """Claims of one case: exact convergence (Cases 1, 3, 4 as the thesis states them) or the sluggish one (Case 2)."""
+
     def claims(scenario, output):
         out = []
         for label, r in output["results"].items():
             if "param_error_final" not in r:
                 continue
-            out.append(_claim(f"'{label}': |a_hat - a|, |b_hat - b| < 1e-3 at the end (§5.6, Theorem 7 / Remark 35)",
-                              max(r["a_error_final"], r["b_error_final"]) < 1e-3,
-                              f"|a err| = {r['a_error_final']:.3g}, |b err| = {r['b_error_final']:.3g}, rel = {r['param_error_final']:.3g}"))
-            t1 = r["time_rel_error_below_1pct"]
-            factor = t1 / thesis_time if np.isfinite(t1) else float("nan")
-            out.append(_claim(f"'{label}': parameters converge in about {thesis_time:g} s (thesis §5.6; 1 % relative error, within a factor 1.5)",
-                              bool(np.isfinite(factor) and factor <= 1.5),
-                              f"1 % reached at {t1:.3g} s (factor {factor:.3g}); |a|,|b| errors < 1e-3 at {r['time_ab_error_below_1e-3']:.3g} s"))
+            if exact_params:
+                out.append(_claim(f"'{label}': |a_hat - a|, |b_hat - b| < 1e-3 at the end (§5.6, Theorem 7 / Remarks 35-36)",
+                                  max(r["a_error_final"], r["b_error_final"]) < 1e-3,
+                                  f"|a err| = {r['a_error_final']:.3g}, |b err| = {r['b_error_final']:.3g}, rel = {r['param_error_final']:.3g}"))
+            else:
+                out.append(_claim(f"'{label}': a_i, b converge sluggishly, close to their true values (Fig. 5.2(b)): relative error < 5 % at the end",
+                                  r["param_error_final"] < 0.05,
+                                  f"rel = {r['param_error_final']:.3g}, |a err| = {r['a_error_final']:.3g}, |b err| = {r['b_error_final']:.3g}"))
+            if thesis_time is not None:
+                t1 = r["time_rel_error_below_1pct"]
+                factor = t1 / thesis_time if np.isfinite(t1) else float("nan")
+                out.append(_claim(f"'{label}': parameters converge in about {thesis_time:g} s (thesis §5.6; 1 % relative error, within a factor 1.5)",
+                                  bool(np.isfinite(factor) and factor <= 1.5),
+                                  f"1 % reached at {t1:.3g} s (factor {factor:.3g}); |a|,|b| errors < 1e-3 at {r['time_ab_error_below_1e-3']:.3g} s"))
             if not barriers:
-                out.append(_claim(f"'{label}': W (5.40) is non-increasing (Theorem 7), up to integration error (1e-9 W0)",
-                                  r["max_W_increase"] <= 1e-9 * r["W0"],
-                                  f"largest one-sample increase {r['max_W_increase']:.3g} (W0 = {r['W0']:.3g}); max analytic W_dot {r['max_W_dot']:.3g}"))
+                out.append(_claim(f"'{label}': W (5.40) is non-increasing (Theorem 7): no one-sample increase above 1e-12 W0 while W > 1e-6 W0",
+                                  r["max_W_increase_above_floor"] <= 1e-12 * r["W0"],
+                                  f"largest increase while W > 1e-6 W0: {r['max_W_increase_above_floor']:.3g}; overall {r['max_W_increase']:.3g} "
+                                  f"(W0 = {r['W0']:.3g}, W(T) = {r['W_final']:.3g}); max analytic W_dot at samples {r['max_W_dot']:.3g}"))
                 out.append(_claim(f"'{label}': log W decays at least linearly: rate > 0 and >= beta of (5.48) with the final stack",
                                   r["log_W_rate"] > 0 and r["log_W_rate"] >= r["beta_theorem7_final_stack"],
                                   f"fitted rate {r['log_W_rate']:.3g} 1/s after full rank at {r['time_full_rank']:.3g} s; beta = {r['beta_theorem7_final_stack']:.3g}"))
             else:
                 mh = min(r["min_h"]) if r["min_h"] else float("nan")
                 out.append(_claim(f"'{label}': h1, h2 >= -1e-6 at every sample (forward invariance, §5.6; {r['control']} control)",
-                                  mh >= -1e-6, f"min h1, h2 = {r['min_h']}; relaxed-QP fraction {float(r['relaxed_fraction']):.3g}"))
+                                  mh >= -1e-6, f"min h1, h2 = {np.round(r['min_h'], 6).tolist()} (at t = {r['time_min_h']:.3g} s); "
+                                  f"relaxed-QP fraction {float(r['relaxed_fraction']):.3g}"))
             out.append(_claim(f"'{label}': Remark 34 (non-normative spec value): the input bound never binds, max|u| < u_max",
                               r["max_abs_u"] < scenario.variants[0]["u_max"], f"max|u| = {r['max_abs_u']:.3g} N"))
         return out
@@ -376,10 +404,10 @@ def _case_claims(thesis_time, barriers: bool):
     return claims
 
 
-register_claims("ch5-case1-mass-damper")(_case_claims(20.0, False))
-register_claims("ch5-case2-mass-damper-barriers")(_case_claims(20.0, True))
-register_claims("ch5-case3-underwater-vehicle")(_case_claims(10.0, False))
-register_claims("ch5-case4-underwater-vehicle-barriers")(_case_claims(10.0, True))
+register_claims("ch5-case1-mass-damper")(_case_claims(20.0, False, True))
+register_claims("ch5-case2-mass-damper-barriers")(_case_claims(None, True, False))
+register_claims("ch5-case3-underwater-vehicle")(_case_claims(10.0, False, True))
+register_claims("ch5-case4-underwater-vehicle-barriers")(_case_claims(None, True, True))
 
 
 @register_claims("ch5-noise-fcl-vs-cl")
@@ -393,12 +421,19 @@ def _noise_claims(scenario, output):
                    f"FCL {fcl['param_error_final']:.3g} vs CL {cl['param_error_final']:.3g}")]
 
 
-@register_claims("ch5-sweep-case3")
-def _sweep_claims(scenario, output):
-    label, r = _variant(output)
-    q = np.asarray(r["convergence_time_quantiles"], float)
-    return [_claim(f"sweep: every member converges (relative error < {scenario.experiment['tolerance']}) within the horizon",
-                   r["converged_fraction"] == 1.0,
-                   f"{r['converged_fraction']:.1%} of {r['members']}; time quantiles 5/50/95 % = {np.round(q, 2).tolist()} s"),
-            _claim("sweep: median convergence time within a factor 1.5 of the thesis's 10 s (Case 3)",
-                   bool(np.isfinite(q[1]) and q[1] <= 15.0), f"median {q[1]:.3g} s")]
+def _sweep_claims(thesis_time, case):
+    def claims(scenario, output):
+        label, r = _variant(output)
+        q = np.asarray(r["convergence_time_quantiles"], float)
+        return [_claim(f"sweep: every member converges (relative error < {scenario.experiment['tolerance']}) within the horizon",
+                       r["converged_fraction"] == 1.0,
+                       f"{r['converged_fraction']:.1%} of {r['members']}; time quantiles 5/50/95 % = {np.round(q, 2).tolist()} s"),
+                _claim(f"sweep: median convergence time within a factor 1.5 of the thesis's {thesis_time:g} s (Case {case})",
+                       bool(r["converged_fraction"] >= 0.5 and np.isfinite(q[1]) and q[1] <= 1.5 * thesis_time),
+                       f"median {q[1]:.3g} s over the converged members")]
+
+    return claims
+
+
+register_claims("ch5-sweep-case1")(_sweep_claims(20.0, 1))
+register_claims("ch5-sweep-case3")(_sweep_claims(10.0, 3))

@@ -53,16 +53,19 @@ class _ClosedLoopField(eqx.Module):
     plant: AbstractPlant
     controller: AbstractController
     disturbance: AbstractDisturbance
+    measurement_noise: AbstractDisturbance | None = None
     continuous_control: bool = eqx.field(static=True, default=False)
 
     def __call__(self, t, y, args):
         x, continuous = y
         u, discrete = args
+        # The controller's continuous states (filters, adaptive laws) see the measured state too.
+        x_meas = x if self.measurement_noise is None else x + self.measurement_noise(t)
         if self.continuous_control:
             # Continuous-time feedback: the control law is re-evaluated at every solver stage.
-            u = self.controller.sample(t, x, continuous, discrete)[0]
+            u = self.controller.sample(t, x_meas, continuous, discrete)[0]
         dx = self.plant.vector_field(t, x, u, self.disturbance(t))
-        dcont = self.controller.rate(t, x, u, continuous, discrete)
+        dcont = self.controller.rate(t, x_meas, u, continuous, discrete)
         return dx, dcont
 
 
@@ -129,7 +132,8 @@ def simulate(
         t_final: Horizon in s (a Python float; the number of steps is static).
         dt: Control period in s.
         disturbance: $d(t)$ entering the plant; none by default.
-        measurement_noise: Added to the state the controller reads; none by default.
+        measurement_noise: Added to the state the controller reads, at the samples and inside the
+            solver stages of its continuous states (filters, adaptive laws); none by default.
         solver: A diffrax solver, used through its `init`/`step` with a fixed step (default `qpclbf_jax.sim.RK4()`; `diffrax.Heun()`, `diffrax.Euler()`, `diffrax.Tsit5()`, ... work too).
         substeps: Solver steps per control period.
         save_every: Save one sample in this many (metrics still use every sample).
@@ -169,7 +173,7 @@ def _simulate(plant, controller, x0, disturbance, measurement_noise, solver, num
               save_every, metrics_window, divergence_bound, t0, checkpoint, continuous_control):
     dtype = jnp.result_type(x0, float)
     x0 = x0.astype(dtype)
-    term = diffrax.ODETerm(_ClosedLoopField(plant, controller, disturbance, continuous_control))
+    term = diffrax.ODETerm(_ClosedLoopField(plant, controller, disturbance, measurement_noise, continuous_control))
     t_start, t_end = metrics_window
     h = dt / substeps
     continuous0, discrete0 = controller.init(jnp.asarray(t0, dtype), x0)
