@@ -30,6 +30,9 @@ from qpclbf_jax.sim import SinusoidReference, simulate  # noqa: E402
 from qpclbf_jax.testing import numpy_arclf_loop  # noqa: E402
 
 
+UNROLL = 4  # simulate(unroll=4): inner-scan unrolling, identical results, fewer loop iterations
+
+
 def build(t_final, dt, n):
     grid = jnp.linspace(-0.5, 0.5, n)
     dth, db = [a.reshape(-1) for a in jnp.meshgrid(grid, grid, indexing="ij")]
@@ -42,7 +45,7 @@ def build(t_final, dt, n):
 
         def cell(a, b):
             m = simulate(InvertedPendulum().perturbed(a, b), controller, jnp.zeros(2), t_final=t_final, dt=dt,
-                         save_every=steps // 100 if steps % 100 == 0 else 1, checkpoint=checkpoint).metrics
+                         save_every=steps // 100 if steps % 100 == 0 else 1, checkpoint=checkpoint, unroll=UNROLL).metrics
             return m.rmse[0] + 0.1 * m.rms_u[0]
 
         return jnp.mean(jax.vmap(cell)(dth, db))

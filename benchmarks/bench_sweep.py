@@ -28,6 +28,7 @@ from qpclbf_jax.sim import SinusoidReference, simulate  # noqa: E402
 from qpclbf_jax.testing import numpy_baseline_loop  # noqa: E402
 
 ROBUST_GAIN = 1.2
+UNROLL = 4  # simulate(unroll=4): inner-scan unrolling, identical results, fewer loop iterations
 
 
 def make_surface(dtype, t_final, dt, n):
@@ -42,7 +43,7 @@ def make_surface(dtype, t_final, dt, n):
     @jax.jit
     def surface(dth, db):
         def cell(a, b):
-            m = simulate(plant0.perturbed(a, b), controller, x0, t_final=t_final, dt=dt, save_every=int(round(t_final / dt))).metrics
+            m = simulate(plant0.perturbed(a, b), controller, x0, t_final=t_final, dt=dt, save_every=int(round(t_final / dt)), unroll=UNROLL).metrics
             return m.rmse[0], m.rms_u[0]
 
         return jax.vmap(cell)(dth, db)

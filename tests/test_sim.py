@@ -226,3 +226,11 @@ def test_measurement_noise_reaches_sample_and_rate():
     # The plant stays at rest (u = 0, x = 0 is an equilibrium); the controller integrates the offset.
     np.testing.assert_allclose(np.asarray(traj.final_controller_state[0]), [1.0, -2.0], rtol=1e-9)
     np.testing.assert_allclose(np.asarray(traj.diagnostics.tracking_error[:, 0]), 1.0)
+
+
+def test_unroll_gives_identical_results():
+    controller = make_qp_clf(robust_gain=1.2)
+    a = simulate(InvertedPendulum().perturbed(0.2, 0.1), controller, jnp.zeros(2), t_final=0.3, dt=1e-3, save_every=30)
+    b = simulate(InvertedPendulum().perturbed(0.2, 0.1), controller, jnp.zeros(2), t_final=0.3, dt=1e-3, save_every=30, unroll=4)
+    np.testing.assert_array_equal(np.asarray(a.final_x), np.asarray(b.final_x))
+    np.testing.assert_array_equal(np.asarray(a.xs), np.asarray(b.xs))

@@ -59,5 +59,5 @@ def build_disturbance(specs: list[dict]):
 def simulate_kwargs(sim: dict) -> dict:
     """Keyword arguments of `simulate` from the `[simulation]` table."""
     return dict(t_final=sim["t_final"], dt=sim["dt"], solver=SOLVER_CLASSES[sim["solver"]](),
-                substeps=sim["substeps"], save_every=sim["save_every"], control=sim["control"],
+                substeps=sim["substeps"], save_every=sim["save_every"], control=sim["control"], unroll=sim["unroll"],
                 metrics_window=tuple(sim["metrics_window"]), divergence_bound=sim["divergence_bound"])

@@ -52,6 +52,7 @@ SIMULATION_FIELDS = {
     "metrics_window": Field("vector", None, length=2),
     "divergence_bound": Field("number", 1e6, positive=True),
     "control": Field("string", "zoh", choices=("zoh", "continuous")),
+    "unroll": Field("int", 1, positive=True, doc="inner-scan unroll (speed knob, same results)"),
 }
 DISTURBANCE_TYPES = {
     "push": {"magnitude": Field("vector", REQUIRED), "start": Field("number", 0.0, nonnegative=True),

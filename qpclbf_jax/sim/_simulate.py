@@ -113,6 +113,7 @@ def simulate(
     t0: float = 0.0,
     checkpoint: bool = False,
     control: str = "zoh",
+    unroll: int = 1,
 ) -> Trajectory:
     r"""Simulate a sampled-data closed loop.
 
@@ -149,6 +150,9 @@ def simulate(
             states still change only at the samples. The difference between the two is the
             sampling effect, e.g. the $O(\Delta t)$ barrier excursion of a ZCBF under a hold.
 
+        unroll: Steps unrolled per iteration of the inner `lax.scan` (a speed knob: fewer loop
+            iterations at the cost of compile time; results are identical).
+
     Returns:
         A `Trajectory`.
 
@@ -157,6 +161,8 @@ def simulate(
             whole number of periods, or a `save_every` that does not divide the number of steps.
     """
     num_steps = _validate(plant, controller, x0, t_final, dt, substeps, save_every, divergence_bound)
+    if not isinstance(unroll, int) or unroll < 1:
+        raise ValueError(f"simulate: `unroll` must be an int >= 1, got {unroll!r}.")
     if control not in ("zoh", "continuous"):
         raise ValueError(f"simulate: `control` must be 'zoh' or 'continuous', got {control!r}.")
     solver = RK4() if solver is None else solver
@@ -164,13 +170,13 @@ def simulate(
     return _simulate(
         plant, controller, jnp.asarray(x0), disturbance, measurement_noise, solver,
         num_steps, float(dt), substeps, save_every, tuple(float(w) for w in metrics_window),
-        float(divergence_bound), float(t0), bool(checkpoint), control == "continuous",
+        float(divergence_bound), float(t0), bool(checkpoint), control == "continuous", unroll,
     )
 
 
 @eqx.filter_jit
 def _simulate(plant, controller, x0, disturbance, measurement_noise, solver, num_steps, dt, substeps,
-              save_every, metrics_window, divergence_bound, t0, checkpoint, continuous_control):
+              save_every, metrics_window, divergence_bound, t0, checkpoint, continuous_control, unroll):
     dtype = jnp.result_type(x0, float)
     x0 = x0.astype(dtype)
     term = diffrax.ODETerm(_ClosedLoopField(plant, controller, disturbance, measurement_noise, continuous_control))
@@ -212,7 +218,8 @@ def _simulate(plant, controller, x0, disturbance, measurement_noise, solver, num
         first = block_index * save_every
         carry, record = step(carry, first)
         if save_every > 1:
-            carry, _ = jax.lax.scan(lambda c, k: (step(c, k)[0], None), carry, first + 1 + jnp.arange(save_every - 1))
+            carry, _ = jax.lax.scan(lambda c, k: (step(c, k)[0], None), carry, first + 1 + jnp.arange(save_every - 1),
+                                    unroll=min(unroll, save_every - 1))
         return carry, record
 
     if checkpoint:
