@@ -199,16 +199,19 @@ def format_table(scenario, output) -> str:
     if scenario.runner == "surface":
         axes = output["axes"]
         metrics = scenario.sweep["metrics"]
-        header = f"{'variant':<28}" + "".join(f"{METRIC_LABELS.get(m, m):>26}" for m in metrics)
+        labels = [METRIC_LABELS.get(m, m) for m in metrics]
+        widths = [max(26, len(lbl) + 2) for lbl in labels]
+        name_w = max(28, max(len(v) for v in output["results"]) + 2)
+        header = f"{'variant':<{name_w}}" + "".join(f"{lbl:>{w}}" for lbl, w in zip(labels, widths))
         lines += ["min / median / max over the grid:", header]
         for label, res in output["results"].items():
-            row = f"{label:<28}"
-            for m in metrics:
+            row = f"{label:<{name_w}}"
+            for m, w in zip(metrics, widths):
                 if m not in res:
-                    row += f"{'—':>26}"
+                    row += f"{'—':>{w}}"
                     continue
                 v = res[m]
-                row += f"{np.nanmin(v):>8.3g} /{np.nanmedian(v):>7.3g} /{np.nanmax(v):>7.3g}"
+                row += f"{f'{np.nanmin(v):.3g} / {np.nanmedian(v):.3g} / {np.nanmax(v):.3g}':>{w}}"
             lines.append(row)
         first = metrics[0]
         names = list(axes)
@@ -224,9 +227,10 @@ def format_table(scenario, output) -> str:
                 lines.append(f"  {a:>+7.3g}" + "".join(f"{values[i, j]:>7.3f}" for j in range(len(axes[names[1]]))))
     else:
         names = ["rmse", "rmse_rate", "rms_u", "peak_u", "barrier_violation", "relaxed_fraction"]
-        lines.append(f"{'variant':<28}" + "".join(f"{METRIC_LABELS.get(m, m):>26}" for m in names))
+        name_w = max(28, max(len(v) for v in output["results"]) + 2)
+        lines.append(f"{'variant':<{name_w}}" + "".join(f"{METRIC_LABELS.get(m, m):>26}" for m in names))
         for label, res in output["results"].items():
-            lines.append(f"{label:<28}" + "".join(f"{float(np.ravel(res[m])[0]):>26.4g}" for m in names))
+            lines.append(f"{label:<{name_w}}" + "".join(f"{float(np.ravel(res[m])[0]):>26.4g}" for m in names))
     if output.get("claims"):
         lines += ["", "claims (evaluated on our numbers):"]
         if output.get("quick"):
