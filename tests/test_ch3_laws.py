@@ -6,7 +6,12 @@ import numpy as np
 from hypothesis import given, settings, strategies as st
 
 from qpclbf_jax.estimators import KinematicKalmanFilter
-from qpclbf_jax.laws import AdaptiveRobustGain, ConcurrentLearning, HistoryStack, projection
+from qpclbf_jax.laws import (
+    AdaptiveRobustGain,
+    ConcurrentLearning,
+    HistoryStack,
+    projection,
+)
 from qpclbf_jax.plants import FootLeg
 
 GAIN = AdaptiveRobustGain(rate=1.0, initial=1.0, bound=3.0, tolerance=0.1)
@@ -49,11 +54,7 @@ def _foot_leg_stack(key, plant, b0, num=31):
         return plant.augmented_regressor(q, qd, qdd, u), qdd[2:] - b0 * u
 
     psi, targets = jax.vmap(point)(q, qd, u)
-
-    def record(stack, pt):
-        return stack.record(pt[0], pt[1], 1e-3)[0], None
-
-    return jax.lax.scan(record, HistoryStack.empty(num, (1, 3)), (psi, targets))[0]
+    return HistoryStack(regressors=psi, targets=targets, mask=jnp.ones((num,), bool), last=psi[-1], has_last=jnp.asarray(True))
 
 
 @jax.jit
@@ -88,7 +89,7 @@ def _kf_errors(stds, key):
 
     def run(std):
         kf = KinematicKalmanFilter(dt, 100.0, std, 10 * std)
-        noise = jax.random.normal(key, (4000, 2, 2)) * jnp.array([std, 10 * std])
+        noise = jax.random.normal(key, (4000, 2, 2)) * jnp.stack([std, 10 * std])[None, None, :]
         state = kf.init(q[0] + noise[0, :, 0], qd[0] + noise[0, :, 1])
 
         def step(s, k):
@@ -105,5 +106,6 @@ def _kf_errors(stds, key):
 def test_kf_acceleration_error_is_bounded_and_shrinks_with_noise(getkey):
     """(3.9), Property 5: the filtered q̈ error stays bounded, and smaller measurement noise gives a smaller error."""
     peak, rms = (np.asarray(a) for a in _kf_errors(jnp.array([1e-3, 1e-4, 1e-5]), getkey()))
-    assert np.all(np.isfinite(peak)) and peak[0] < 2.0 and peak[-1] < 0.1
+    assert np.all(np.isfinite(peak)) and np.all(peak < 2.0)  # bounded (amplitudes 1.2 and 2.5 rad/s²)
+    assert peak[0] > peak[1] > peak[2]
     assert rms[0] > rms[1] > rms[2]

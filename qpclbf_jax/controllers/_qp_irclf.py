@@ -23,7 +23,7 @@ The baselines of Remark 14 (`controllers/_qp_rclf_ch3.py`) share `active_space_s
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Bool, Float, Int
+from jaxtyping import Array, Float, Int
 
 from .._misc import as_float
 from ..certificates import QuadraticCLF, rclf_row, robust_term_norm

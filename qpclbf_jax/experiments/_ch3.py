@@ -14,16 +14,30 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..controllers._qp_irclf import QPIRCLF, error_state_clf
-from ..controllers._qp_rclf_ch3 import AdaptiveQPRCLF, QPRCLF
+from ..controllers._qp_rclf_ch3 import QPRCLF, AdaptiveQPRCLF
 from ..estimators import KinematicKalmanFilter
 from ..laws._concurrent_learning import ConcurrentLearning
 from ..laws._robust_gain import AdaptiveRobustGain
 from ..plants._crane import OverheadCrane
 from ..plants._foot_leg import FootLeg
 from ..sim import GaussianNoise, RectangularPush, SumDisturbance, simulate
-from ._build import build_controller, build_disturbance, build_plant, build_reference, simulate_kwargs
+from ._build import (
+    build_controller,
+    build_disturbance,
+    build_plant,
+    build_reference,
+    simulate_kwargs,
+)
 from ._claims import _claim, register_claims
-from ._registry import ControllerType, Field, PlantType, fail, register_controller, register_plant, register_runner
+from ._registry import (
+    ControllerType,
+    Field,
+    PlantType,
+    fail,
+    register_controller,
+    register_plant,
+    register_runner,
+)
 
 # --------------------------------------------------------------------------------------------- plants
 _FOOT_LEG_FIELDS = {
@@ -66,8 +80,8 @@ _COMMON = {
     "decay_rate": Field("number", 1.0, positive=True, doc="alpha_Q of (3.25)"),
     "slack_weight": Field("number", 10.0, positive=True, doc="l_rclf of (3.41)"),
     "bound_slack_weight": Field("number", 1.0, positive=True, doc="l_cont of (3.41)"),
-    "u_min": Field("vector", None, doc="lower input bound"),
-    "u_max": Field("vector", None, doc="upper input bound"),
+    "u_min": Field("number", None, doc="lower input bound (every active input)"),
+    "u_max": Field("number", None, doc="upper input bound (every active input)"),
     "kf_jerk": Field("number", 100.0, positive=True, doc="white-jerk intensity q_j (spec §9 #14)"),
     "kf_position_std": Field("number", 1e-4, positive=True), "kf_velocity_std": Field("number", 1e-3, positive=True),
     "kf_lag": Field("int", 50, positive=True, doc="fixed-point smoother lag N_s"),
@@ -86,7 +100,7 @@ def _check(where, spec):
     for name in ("u_min", "u_max"):
         if spec[name] is None:
             fail(f"{where}.{name}", "required (vector)")
-    if len(spec["u_min"]) != len(spec["u_max"]) or not all(a < b for a, b in zip(spec["u_min"], spec["u_max"])):
+    if not spec["u_min"] < spec["u_max"]:
         fail(f"{where}.u_max", f"expected u_min < u_max componentwise, got {spec['u_min']} and {spec['u_max']}")
     if "Kr_init" in spec and spec["Kr_init"] > spec["Kr_max"]:
         fail(f"{where}.Kr_init", f"expected Kr(0) <= Kr_max = {spec['Kr_max']} (3.36), got {spec['Kr_init']}")
@@ -100,7 +114,7 @@ def _common(spec, model, reference):
     return dict(reference=reference, model=model, clf=error_state_clf(jnp.asarray(spec["Q"]), spec["decay_rate"], na),
                 estimator=KinematicKalmanFilter(spec["sample_period"], spec["kf_jerk"], spec["kf_position_std"], spec["kf_velocity_std"],
                                                 lag=spec["kf_lag"]),
-                u_min=jnp.asarray(spec["u_min"]), u_max=jnp.asarray(spec["u_max"]), slack_weight=spec["slack_weight"],
+                u_min=jnp.full((na,), spec["u_min"]), u_max=jnp.full((na,), spec["u_max"]), slack_weight=spec["slack_weight"],
                 bound_slack_weight=spec["bound_slack_weight"], dt=spec["sample_period"])
 
 
@@ -150,7 +164,10 @@ def run_metrics(plant, model, traj, kind: str, fall_after: float = 0.5) -> dict:
     m = traj.metrics
     n = plant.num_dof
     xs, us, ts = traj.xs, traj.us, traj.ts
-    out = {"RMSEt": m.rmse[0] + m.rmse_rate[0], "umax": m.peak_u[0], "RMSu": m.rms_u[0], "diverged": traj.diverged}
+    out = {"RMSEt": m.rmse[0] + m.rmse_rate[0], "umax": m.peak_u[0], "RMSu": m.rms_u[0], "diverged": traj.diverged,
+           "peak_u": jnp.max(m.peak_u)}  # `peak_u`: every input, for the generic input-bound claim
+    # The generic columns of `format_table` (first component), so the sweep's output prints like the others.
+    out.update({f: jnp.ravel(getattr(m, f))[0] for f in ("rmse", "rmse_rate", "rms_u", "barrier_violation", "relaxed_fraction")})
     b0 = model.control_map(jnp.zeros((n,), xs.dtype))
     xi = true_xi(plant, b0, xs, us)
     xi_hat = traj.discrete_states.v_ad
@@ -271,8 +288,8 @@ def plot_ch3(scenario, plant, model, reference, trajectories, out_dir: Path) -> 
     for v in scenario.variants:
         if v["type"] == "qp_irclf":
             axs[4].axhline(v["Kr_max"] * np.sqrt(1 + v["Kr_nu"]), color="r", ls=":", label="Kr_max sqrt(1+ν)")
-        axs[3].axhline(v["u_max"][0], color="r", ls=":", lw=0.8)
-        axs[3].axhline(v["u_min"][0], color="r", ls=":", lw=0.8)
+        axs[3].axhline(v["u_max"], color="r", ls=":", lw=0.8)
+        axs[3].axhline(v["u_min"], color="r", ls=":", lw=0.8)
     titles = ["passive states" + (" (y, θ) and quasi-static" if foot else " (θ)"), "active coordinate vs reference",
               "phase portrait (q_a, q̇_a)", "input u", "robust gain K_r", "ξ (black) vs ξ̂"]
     for ax, title in zip(axs, titles):
@@ -312,20 +329,36 @@ def sweep_members(plant, controller, x0, reference_model, uncertainties, pushes,
     Member $(\\Delta, P)$: the plant is fixed (true values); the controller's model is `reference_model.scaled(1/(1+Δ))`;
     pushes $+P$ and $-P$ N·m on the active coordinate at `push_start` (spec §9 #11).
     """
-    n, l = plant.num_dof, plant.num_passive
     D, P = jnp.meshgrid(jnp.asarray(uncertainties), jnp.asarray(pushes), indexing="ij")
+    out = _sweep_call(plant, controller, x0, reference_model, D.reshape(-1), P.reshape(-1), noise, float(t_final), float(dt),
+                      tuple(float(s) for s in push_start), float(push_duration), int(save_every), kind)
+    return jax.tree_util.tree_map(lambda a: a.reshape(D.shape), out)
+
+
+def _sweep_members_impl(plant, controller, x0, reference_model, deltas, pushes, noise, t_final, dt, push_start, push_duration,
+                        save_every, kind):
+    n, l = plant.num_dof, plant.num_passive
 
     def member(delta, push):
         model = reference_model.scaled(1.0 / (1.0 + delta))
-        ctrl = jax.tree_util.tree_map(lambda a: a, controller)
-        ctrl = _replace_model(ctrl, model)
+        ctrl = _replace_model(controller, model)
         mag = jnp.zeros((n,)).at[l].set(push)
         dist = SumDisturbance((RectangularPush(mag, push_start[0], push_duration), RectangularPush(-mag, push_start[1], push_duration)))
         traj = simulate(plant, ctrl, x0, t_final=t_final, dt=dt, disturbance=dist, measurement_noise=noise, save_every=save_every)
         return run_metrics(plant, model, traj, kind)
 
-    out = jax.jit(jax.vmap(member))(D.reshape(-1), P.reshape(-1))
-    return jax.tree_util.tree_map(lambda a: a.reshape(D.shape), out)
+    return jax.vmap(member)(deltas, pushes)
+
+
+def _filter_jit(fn):
+    import equinox as eqx
+
+    return eqx.filter_jit(fn)
+
+
+# Module-level jit (python scalars, strings and tuples are static): a repeated call with the same shapes reuses
+# the compiled sweep instead of retracing a fresh closure.
+_sweep_call = _filter_jit(_sweep_members_impl)
 
 
 def _replace_model(controller, model):
@@ -348,6 +381,8 @@ def run_sweep(scenario, out_dir: Path, progress):
     unc = np.asarray(exp.get("uncertainty", np.linspace(0.0, 1.0, 11).tolist()), float)
     pushes = np.asarray(exp.get("push", np.linspace(0.0, 60.0, 10).tolist()), float)
     sim = scenario.simulation
+    if sim["t_final"] <= 5.0:  # `--quick` (horizon <= 5 s): first, middle, last value of each axis, as `quick_version`
+        unc, pushes = (a if a.size <= 3 else a[[0, a.size // 2, -1]] for a in (unc, pushes))
     x0 = jnp.asarray(sim["x0"])
     noise = _noise(scenario, plant)
     results, timings = {}, {}

@@ -1,0 +1,170 @@
+"""Benchmark: the Chapter 3 uncertainty × push sweep of the foot-leg in one vmapped call, vs a NumPy per-step loop.
+
+Prints compile and run time, sim-steps/s of the vmapped QP-IRCLF sweep (default 11 × 10 = 110 members, 100 s at
+1 kHz), and the ratio to a NumPy per-step implementation of the same QP-IRCLF step (closed-form QP (spec §4.6),
+the same KF/smoother, CL and K_r laws), timed here on a subset of members and a shorter horizon, extrapolated
+linearly in members × steps.
+
+    python benchmarks/bench_ch3_sweep.py [--members-unc 11] [--members-push 10] [--t-final 100] [--numpy-seconds 2]
+    python benchmarks/bench_ch3_sweep.py --quick   # smoke run: 2 x 2 members, 0.5 s, NumPy 0.2 s (not a benchmark)
+"""
+
+import argparse
+import platform
+import time
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from qpclbf_jax.experiments import load_scenario  # noqa: E402
+from qpclbf_jax.experiments._build import build_controller, build_plant, build_reference  # noqa: E402
+from qpclbf_jax.experiments._ch3 import sweep_members  # noqa: E402
+
+
+# ------------------------------------------------------------------------------------------- NumPy reference
+def numpy_qp_irclf(t_final, dt=1e-3, delta=0.4, push=30.0):
+    """One QP-IRCLF run of the foot-leg, one Python iteration per sample (NumPy only)."""
+    mf, ml, lc, de, k, Il, If, cg, g = 2.0, 36.0, 0.5, 0.2, 5850.0, 3.0, 3.0, 400.0, 9.81
+    s = 1 / (1 + delta)
+    Iln, mln, lcn = Il * s, ml * s, lc * s
+    b0 = 1 / (Iln + mln * lcn**2)
+    theta_nom = np.array([1.0, mln * lcn / (Iln + mln * lcn**2)])
+
+    def accel(x, u, d):
+        y, th, al, yd, thd, ald = x
+        phi = th + al
+        sphi, cphi = np.sin(phi), np.cos(phi)
+        a = ml * lc**2 + Il
+        M = np.array([[mf + ml, -ml * lc * sphi, -ml * lc * sphi], [-ml * lc * sphi, a + If, a], [-ml * lc * sphi, a, a]])
+        J = np.array([[1, -de * np.cos(th), 0], [1, de * np.cos(th), 0]])
+        qd = x[3:]
+        cq = np.array([-ml * lc * cphi * (thd + ald) ** 2, 0, 0])
+        G = np.array([g * (mf + ml) + 2 * k * y, k * de**2 * np.sin(2 * th) - g * ml * lc * sphi, -g * ml * lc * sphi])
+        G = G + cg * J.T @ (J @ qd)
+        return np.linalg.solve(M, np.array([0, 0, u]) + d - cq - G)
+
+    def f(x, u, d):
+        return np.concatenate([x[3:], accel(x, u, d)])
+
+    P = np.array([[np.sqrt(3), 1.0], [1.0, np.sqrt(3)]])
+    Ad = np.array([[1, dt, dt**2 / 2], [0, 1, dt], [0, 0, 1]])
+    Qd = 100.0 * np.array([[dt**5 / 20, dt**4 / 8, dt**3 / 6], [dt**4 / 8, dt**3 / 3, dt**2 / 2], [dt**3 / 6, dt**2 / 2, dt]])
+    A6 = np.zeros((6, 6)); A6[:3, :3] = Ad; A6[3:, 3:] = np.eye(3)
+    Q6 = np.zeros((6, 6)); Q6[:3, :3] = Qd
+    H = np.zeros((2, 6)); H[0, 0] = H[1, 1] = 1
+    R = np.diag([1e-8, 1e-6])
+    x = np.array([0, 0, -0.0785, 0, 0, 0.0])
+    mean = np.zeros((3, 6)); mean[:, 0] = mean[:, 3] = x[:3]
+    cov = np.zeros((3, 6, 6)); cov[:, :3, :3] = cov[:, 3:, 3:] = np.diag([1e-8, 1e-6, 1.0])
+    active, age = False, 0
+    est = np.concatenate([theta_nom, [0.0]]); Kr = 1.0; u_prev = 0.0; pend_u = 0.0
+    regs, tars, last = [], [], None
+    eta = np.array([1.0, 1.0, 0.01])
+    rng = np.random.default_rng(0)
+    for step in range(round(t_final / dt)):
+        t = step * dt
+        xm = x + rng.normal(size=6) * np.array([1e-4] * 3 + [1e-3] * 3)
+        start = step % 10 == 0 and not active
+        mean = mean @ A6.T
+        cov = np.einsum("ij,njk,lk->nil", A6, cov, A6) + Q6
+        if start:
+            mean[:, 3:] = mean[:, :3]; cov[:, 3:, 3:] = cov[:, :3, :3]; cov[:, :3, 3:] = cov[:, :3, :3]; cov[:, 3:, :3] = cov[:, :3, :3]
+            active, age = True, 0
+        elif active:
+            age += 1
+        for j in range(3):
+            S = H @ cov[j] @ H.T + R
+            K = cov[j] @ H.T @ np.linalg.inv(S)
+            mean[j] = mean[j] + K @ (np.array([xm[j], xm[3 + j]]) - H @ mean[j])
+            IKH = np.eye(6) - K @ H
+            cov[j] = IKH @ cov[j] @ IKH.T + K @ R @ K.T
+        qdd = mean[:, 2]
+        if active and age >= 50:
+            sm = mean[:, 3:]
+            psi = np.array([-sm[1, 2], np.sin(sm[1, 0] + sm[2, 0]) * (g + sm[0, 2]), pend_u])
+            T = sm[2, 2] - b0 * pend_u
+            if last is None or np.linalg.norm(psi - last) >= 0.1 * np.linalg.norm(psi):
+                if len(regs) < 31:
+                    regs.append(psi); tars.append(T); last = psi
+            active = False
+        ref = 0.175 * np.sin(0.5 * t); refd = 0.0875 * np.cos(0.5 * t); refdd = -0.04375 * np.sin(0.5 * t)
+        zeta = np.array([ref - x[2] if False else ref - xm[2], refd - xm[5]])
+        psi_hat = np.array([-qdd[1], np.sin(xm[1] + xm[2]) * (g + qdd[0]), u_prev])
+        v_ad = psi_hat @ est
+        zPE = (P @ zeta)[1]
+        V = zeta @ P @ zeta
+        psi0 = 2 * (P @ zeta) @ np.array([zeta[1], 0.0]) + V + Kr * abs(zPE)
+        psi1 = 2 * zPE
+        a_up, b_lo = refdd - v_ad + b0 * 150, refdd - v_ad - b0 * 150
+        best, bestJ = 0.0, np.inf
+        for sr in (0, 1):
+            for sh, sl in ((0, 0), (1, 0), (0, 1)):
+                v = (-sr * 10 * psi0 * psi1 + sh * a_up + sl * b_lo) / (1 + sr * 10 * psi1**2 + sh + sl)
+                Jv = v**2 + 10 * max(psi0 + psi1 * v, 0) ** 2 + max(v - a_up, 0) ** 2 + max(b_lo - v, 0) ** 2
+                if Jv < bestJ:
+                    best, bestJ = v, Jv
+        u = float(np.clip((refdd - best - v_ad) / b0, -150, 150))
+        if start:
+            pend_u = u
+        g_k = (Kr**2 - 9) / 0.9
+        Kr += dt * (abs(zPE) * (1 - g_k) if g_k > 0 and abs(zPE) * Kr > 0 else abs(zPE))
+        if regs:
+            Z = np.array(regs); Hs = Z.T @ Z; bs = Z.T @ np.array(tars)
+        else:
+            Hs, bs = np.zeros((3, 3)), np.zeros(3)
+        est = np.linalg.solve(np.eye(3) + dt * eta[:, None] * Hs, est + dt * (-eta * psi_hat * zPE + eta * bs))
+        u_prev = u
+        d = np.array([0, 0, push if 30 <= t < 30.1 else (-push if 60 <= t < 60.1 else 0.0)])
+        k1 = f(x, u, d); k2 = f(x + dt / 2 * k1, u, d); k3 = f(x + dt / 2 * k2, u, d); k4 = f(x + dt * k3, u, d)
+        x = x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return x
+
+
+def main():
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--members-unc", type=int, default=11)
+    parser.add_argument("--members-push", type=int, default=10)
+    parser.add_argument("--t-final", type=float, default=100.0)
+    parser.add_argument("--numpy-seconds", type=float, default=2.0, help="simulated seconds of the NumPy loop")
+    parser.add_argument("--numpy-members", type=int, default=1)
+    parser.add_argument("--quick", action="store_true", help="smoke run (2 x 2 members, 0.5 s, NumPy 0.2 s); overrides the sizes")
+    args = parser.parse_args()
+    if args.quick:
+        args.members_unc, args.members_push, args.t_final, args.numpy_seconds, args.numpy_members = 2, 2, 0.5, 0.2, 1
+    scenario = load_scenario("ch3-sweep-foot-leg")
+    plant = build_plant(scenario.plant)
+    reference = build_reference(scenario.reference)
+    controller = build_controller(scenario.variants[0], plant, reference, 1e-3)
+    unc = np.linspace(0.0, 1.0, args.members_unc)
+    pushes = np.linspace(0.0, 90.0, args.members_push)
+    members = unc.size * pushes.size
+    steps = round(args.t_final / 1e-3)
+    x0 = jnp.asarray(scenario.simulation["x0"])
+    print(f"device {jax.devices()[0]}, jax {jax.__version__}, python {platform.python_version()}, float64")
+    t0 = time.perf_counter()
+    out = sweep_members(plant, controller, x0, plant, unc, pushes, t_final=args.t_final, dt=1e-3)
+    jax.block_until_ready(out)
+    first = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    out = sweep_members(plant, controller, x0, plant, unc + 1e-9, pushes, t_final=args.t_final, dt=1e-3)
+    jax.block_until_ready(out)
+    run = time.perf_counter() - t0
+    rate = members * steps / run
+    print(f"QP-IRCLF sweep: {members} members x {steps} steps; first call (compile + run) {first:.1f} s, "
+          f"run {run:.1f} s -> compile ~{first - run:.1f} s, {rate:,.0f} sim-steps/s; falls: {int(np.sum(out['fell']))}/{members}")
+    t0 = time.perf_counter()
+    for i in range(args.numpy_members):
+        numpy_qp_irclf(args.numpy_seconds, delta=0.4, push=30.0)
+    np_time = time.perf_counter() - t0
+    np_rate = args.numpy_members * round(args.numpy_seconds / 1e-3) / np_time
+    print(f"NumPy per-step loop: {np_rate:,.0f} sim-steps/s ({args.numpy_members} member(s) x {args.numpy_seconds} s simulated); "
+          f"extrapolated sweep time {members * steps / np_rate:,.0f} s")
+    print(f"speed-up (vmapped run vs NumPy loop, same machine): {rate / np_rate:,.0f}x; including compile: "
+          f"{members * steps / first / np_rate:,.0f}x")
+
+
+if __name__ == "__main__":
+    main()
