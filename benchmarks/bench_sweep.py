@@ -9,9 +9,13 @@ timed on a subset of cells and steps and extrapolated to the full surface (state
 
 import argparse
 import json
+import os
 import platform
 import time
 from pathlib import Path
+
+# Expose every CPU core as a JAX device so the sharded run can use them (set before importing jax).
+os.environ.setdefault("XLA_FLAGS", f"--xla_force_host_platform_device_count={os.cpu_count()}")
 
 import jax
 
@@ -51,8 +55,17 @@ def make_surface(dtype, t_final, dt, n):
     return surface, (dth, db)
 
 
-def time_jax(dtype, t_final, dt, n, repeats):
+def time_jax(dtype, t_final, dt, n, repeats, shard=False):
     surface, args = make_surface(dtype, t_final, dt, n)
+    if shard:
+        # The batch axis split over all local devices (here: one per CPU core); padded to a multiple.
+        from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+        devices = jax.devices()
+        pad = (-args[0].shape[0]) % len(devices)
+        args = tuple(jnp.concatenate([a, a[:pad]]) for a in args)
+        sharding = NamedSharding(Mesh(np.array(devices), ("batch",)), PartitionSpec("batch"))
+        args = tuple(jax.device_put(a, sharding) for a in args)
     start = time.perf_counter()
     compiled = surface.lower(*args).compile()
     compile_s = time.perf_counter() - start
@@ -62,8 +75,9 @@ def time_jax(dtype, t_final, dt, n, repeats):
         out = jax.block_until_ready(compiled(*args))
         runs.append(time.perf_counter() - start)
     steps = n * n * int(round(t_final / dt))
-    return {"dtype": str(jnp.dtype(dtype)), "compile_s": compile_s, "run_s": min(runs), "run_s_all": runs,
-            "sim_steps": steps, "sim_steps_per_s": steps / min(runs), "rmse": np.asarray(out[0]).tolist()}
+    return {"dtype": str(jnp.dtype(dtype)), "devices": len(jax.devices()) if shard else 1, "compile_s": compile_s,
+            "run_s": min(runs), "run_s_all": runs, "sim_steps": steps, "sim_steps_per_s": steps / min(runs),
+            "rmse": np.asarray(out[0])[: n * n].tolist()}
 
 
 def time_numpy(t_final, dt, n, cells, t_subset):
@@ -90,9 +104,16 @@ def main():
     report = {"benchmark": "baseline QP-CLF (Kr=1.2) Δθ×Δb surface", "grid": f"{n}x{n}", "t_final": t_final, "dt": dt,
               "numpy_per_step_loop": numpy_ref, "jax": {}}
     for dtype in (jnp.float64, jnp.float32):
-        res = time_jax(dtype, t_final, dt, n, repeats=2 if args.quick else 3)
-        res["speedup_vs_numpy_loop"] = numpy_ref["extrapolated_full_surface_s"] / res["run_s"]
-        report["jax"][res["dtype"]] = res
+        for shard in ((False, True) if len(jax.devices()) > 1 else (False,)):
+            res = time_jax(dtype, t_final, dt, n, repeats=2 if args.quick else 3, shard=shard)
+            res["speedup_vs_numpy_loop"] = numpy_ref["extrapolated_full_surface_s"] / res["run_s"]
+            key = res["dtype"] + (f" sharded over {res['devices']} devices" if shard else "")
+            report["jax"][key] = res
+    if len(jax.devices()) > 1:
+        sharded = np.asarray(report["jax"][f"float64 sharded over {len(jax.devices())} devices"]["rmse"])
+        report["sharded_vs_single_max_abs_rmse_diff"] = float(np.max(np.abs(sharded - np.asarray(report["jax"]["float64"]["rmse"]))))
+    report["note"] = ("the NumPy loop is single-threaded; the single-device JAX rows use one XLA CPU device, the sharded rows "
+                      "split the 121 cells over one device per core")
     r64, r32 = np.asarray(report["jax"]["float64"]["rmse"]), np.asarray(report["jax"]["float32"]["rmse"])
     report["float32_vs_float64_max_rel_rmse_diff"] = float(np.max(np.abs(r32 - r64) / np.abs(r64)))
     report["environment"] = {"jax": jax.__version__, "device": str(jax.devices()[0]), "python": platform.python_version(),
