@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
-from .._misc import as_float, as_inexact
+from .._misc import as_float, as_inexact, small_einsum
 from ._checks import check_positive, check_shape, check_square, check_symmetric, is_concrete
 from ._pwmnc import pwmnc
 from ._riccati import integrator_chain, rapid_exponential_scaling, solve_care
@@ -154,6 +154,14 @@ class AbstractCLF(eqx.Module):
         return pwmnc(*self.rclf_row(xi, robust_gain))
 
 
+def _quadratic_lie_derivatives(P, F, G, xi):
+    # Elementwise contractions (small_einsum): these run at every RK4 stage of every member.
+    P_xi = small_einsum("ij,j->i", P, xi)
+    LFV = 2.0 * small_einsum("i,ij,j->", P_xi, F, xi)
+    LGV = 2.0 * (small_einsum("i,i->", P_xi, G) if G.ndim == 1 else small_einsum("i,im->m", P_xi, G))
+    return LFV, LGV
+
+
 def _block_sizes(G) -> tuple[int, int]:
     n = np.shape(G)[0]
     m = 1 if np.ndim(G) == 1 else np.shape(G)[1]
@@ -247,13 +255,12 @@ class RESCLF(AbstractCLF):
     def value(self, xi: Float[ArrayLike, " n"]) -> Float[Array, ""]:
         r"""$V_\gamma = \xi^TP_\gamma\xi$ (2.28)."""
         xi = as_inexact(xi)
-        return xi @ self.P_gamma @ xi
+        return small_einsum("i,ij,j->", xi, self.P_gamma, xi)
 
     def lie_derivatives(self, xi: Float[ArrayLike, " n"]) -> tuple[Float[Array, ""], Float[Array, " *m"]]:
         r"""$L_FV_\gamma = \xi^T(P_\gamma F + F^TP_\gamma)\xi$ and $L_GV_\gamma = 2\xi^TP_\gamma G$ (2.32)."""
         xi = as_inexact(xi)
-        Pg_xi = self.P_gamma @ xi
-        return 2.0 * Pg_xi @ (self.F @ xi), 2.0 * Pg_xi @ self.G
+        return _quadratic_lie_derivatives(self.P_gamma, self.F, self.G, xi)
 
 
 class QuadraticCLF(AbstractCLF):
@@ -296,13 +303,12 @@ class QuadraticCLF(AbstractCLF):
     def value(self, xi: Float[ArrayLike, " n"]) -> Float[Array, ""]:
         r"""$V = \xi^TP\xi$ (3.23), (5.14)."""
         xi = as_inexact(xi)
-        return xi @ self.P @ xi
+        return small_einsum("i,ij,j->", xi, self.P, xi)
 
     def lie_derivatives(self, xi: Float[ArrayLike, " n"]) -> tuple[Float[Array, ""], Float[Array, " *m"]]:
         r"""$L_FV = \xi^T(PF + F^TP)\xi$, $L_GV = 2\xi^TPG$ (3.25), (5.16)."""
         xi = as_inexact(xi)
-        P_xi = self.P @ xi
-        return 2.0 * P_xi @ (self.F @ xi), 2.0 * P_xi @ self.G
+        return _quadratic_lie_derivatives(self.P, self.F, self.G, xi)
 
 
 def _chain_defaults(Q, F, G) -> tuple[Array, Array, int]:

@@ -19,7 +19,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
-from .._misc import as_float
+from .._misc import as_float, small_einsum
 from ..certificates import RESCLF
 from ..estimators import KinematicKalmanFilter, SmootherState
 from ..laws import HistoryStack
@@ -167,7 +167,7 @@ class QPARCLF(AbstractController):
         xi_PG = 0.5 * LGV  # ξᵀP_γG = ½ L_GV (spec §4.2)
         stack = discrete.stack
         residuals = stack.residuals(theta_hat)[:, 0]  # ε̂_i with the current θ̂ (2.42)
-        cl_term = jnp.einsum("mr,m->r", stack.regressors[:, 0, :], residuals)
+        cl_term = small_einsum("mr,m->r", stack.regressors[:, 0, :], residuals)
         return -self.eta_a * phi * xi_PG - self.eta_b * cl_term
 
 

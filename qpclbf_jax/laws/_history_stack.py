@@ -26,13 +26,15 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
+from .._misc import small_einsum
+
 _NORM_GUARD = 1e-9
 
 
 def _information(regressors, mask):
     # H = Σ_i mask_i Φ_iᵀ Φ_i  (r × r)
     weighted = regressors * mask[:, None, None].astype(regressors.dtype)
-    return jnp.einsum("mqr,mqs->rs", weighted, regressors)
+    return small_einsum("mqr,mqs->rs", weighted, regressors)
 
 
 def min_eigenvalue(H: Float[Array, "r r"], sweeps: int = 8) -> Float[Array, ""]:
@@ -138,7 +140,7 @@ class HistoryStack(eqx.Module):
 
     def residuals(self, parameters: Float[Array, " r"]) -> Float[Array, "m q"]:
         """$\\Phi_i\\hat\\theta - y_i$ for every slot (zero in empty slots), with the *current* estimate."""
-        predicted = jnp.einsum("mqr,r->mq", self.regressors, parameters)
+        predicted = small_einsum("mqr,r->mq", self.regressors, parameters)
         return jnp.where(self.mask[:, None], predicted - self.targets, 0.0)
 
     def record(
@@ -164,21 +166,32 @@ class HistoryStack(eqx.Module):
         candidate_ok = jnp.asarray(enabled) & (norm > _NORM_GUARD) & (~self.has_last | (novelty >= threshold))
 
         full = jnp.all(self.mask)
+        slots = jnp.arange(self.capacity)
         first_free = jnp.argmin(self.mask)  # index of the first False slot (when not full)
-        # When full: σ_min with the candidate in slot j, for every j (vmapped trial replacements).
-        trial = jax.vmap(lambda j: _sigma_min(self.regressors.at[j].set(regressor), self.mask))(jnp.arange(self.capacity))
+        # When full: σ_min with the candidate in slot j, for every j. The information matrix of
+        # that trial is a rank-q update of the current one, H - Φ_jᵀΦ_j + Φ_cᵀΦ_c, which costs
+        # O(m r²) instead of rebuilding m stacks (O(m² r²)); only its value when full is used.
+        H = jax.lax.stop_gradient(self.information())
+        stored = jax.lax.stop_gradient(self.regressors) * self.mask[:, None, None].astype(self.regressors.dtype)
+        removed = jnp.sum(stored[:, :, :, None] * stored[:, :, None, :], axis=1)  # (m, r, r): Φ_jᵀΦ_j
+        added = jnp.sum(reg_sg[:, :, None] * reg_sg[:, None, :], axis=0)  # Φ_cᵀΦ_c
+        trial_information = H[None] - removed + self.mask[:, None, None] * added[None]
+        trial = jnp.sqrt(jnp.maximum(jax.vmap(min_eigenvalue)(trial_information), 0.0))
         best = jnp.argmax(trial)
-        improves = trial[best] > self.sigma_min()
+        improves = trial[best] > jnp.sqrt(jnp.maximum(min_eigenvalue(H), 0.0))
         slot = jnp.where(full, best, first_free)
         accepted = candidate_ok & (~full | improves)
+        # One-hot selects rather than `buffer.at[slot].set`: under vmap a dynamic-index scatter
+        # is a separate, unfused kernel per buffer on CPU; the select fuses with its neighbours.
+        write = accepted & (slots == slot)
 
         def put(buffer, value):
-            return jnp.where(accepted, buffer.at[slot].set(value), buffer)
+            return jnp.where(jnp.reshape(write, (-1,) + (1,) * (buffer.ndim - 1)), value, buffer)
 
         new = HistoryStack(
-            regressors=put(self.regressors, regressor),
-            targets=put(self.targets, target),
-            mask=put(self.mask, True),
+            regressors=put(self.regressors, regressor[None]),
+            targets=put(self.targets, target[None]),
+            mask=self.mask | write,
             last=jnp.where(accepted, regressor, self.last),
             has_last=self.has_last | accepted,
         )
