@@ -15,7 +15,10 @@ import platform
 import time
 from pathlib import Path
 
-import jax
+# Expose every CPU core as a JAX device so the sharded rows can use them (set before importing jax).
+os.environ.setdefault("XLA_FLAGS", f"--xla_force_host_platform_device_count={os.cpu_count()}")
+
+import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 
@@ -48,9 +51,20 @@ def build(t_final, dt, n):
                          save_every=steps // 100 if steps % 100 == 0 else 1, checkpoint=checkpoint, unroll=UNROLL).metrics
             return m.rmse[0] + 0.1 * m.rms_u[0]
 
-        return jnp.mean(jax.vmap(cell)(dth, db))
+        # The mean over the n*n cells only: a sharded batch is padded to a multiple of the device count.
+        return jnp.mean(jax.vmap(cell)(dth, db)[: n * n])
 
     return surface_cost, (dth, db)
+
+
+def shard_batch(*arrays):
+    """Split the batch axis over all local devices (one per CPU core here), padded to a multiple."""
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    devices = jax.devices()
+    pad = (-arrays[0].shape[0]) % len(devices)
+    sharding = NamedSharding(Mesh(np.array(devices), ("batch",)), PartitionSpec("batch"))
+    return tuple(jax.device_put(jnp.concatenate([a, a[:pad]]), sharding) for a in arrays)
 
 
 def timed(fn, *args, repeats):
@@ -86,6 +100,20 @@ def main():
     backward = jax.jit(jax.grad(surface_cost))
     f_compile, f_run = timed(forward, gains, dth, db, repeats=2)
     b_compile, b_run = timed(backward, gains, dth, db, repeats=2)
+    # Forward-mode alternative for few parameters: 4 tangents in one vmapped pass (same gradient).
+    forward_mode = jax.jit(jax.jacfwd(surface_cost))
+    j_compile, j_run = timed(forward_mode, gains, dth, db, repeats=2)
+    grad_agreement = float(jnp.max(jnp.abs(forward_mode(gains, dth, db) - backward(gains, dth, db))))
+    sharded = {}
+    if len(jax.devices()) > 1:
+        sdth, sdb = shard_batch(dth, db)
+        s_compile, s_run = timed(forward, gains, sdth, sdb, repeats=2)
+        sb_compile, sb_run = timed(backward, gains, sdth, sdb, repeats=2)
+        sharded = {"devices": len(jax.devices()), "compile_s": s_compile, "run_s": s_run, "sim_steps_per_s": steps / s_run,
+                   "speedup_vs_numpy_loop": numpy_full_s / s_run,
+                   "max_abs_cost_diff_vs_single": float(abs(forward(gains, sdth, sdb) - forward(gains, dth, db))),
+                   "reverse_mode_gradient": {"compile_s": sb_compile, "run_s": sb_run, "ratio_to_forward": sb_run / s_run},
+                   "note": "the 121 cells split over one XLA CPU device per core (padded to a multiple); the NumPy loop is single-threaded"}
     report = {
         "benchmark": "QP-ARCLF Δθ×Δb surface (difference targets, K_r = 1.2, θ̂(0) = θ_nom)",
         "grid": f"{n}x{n}", "t_final": t_final, "dt": dt, "sim_steps": steps, "dtype": "float64",
@@ -95,6 +123,10 @@ def main():
         "speedup_vs_numpy_loop": numpy_full_s / f_run,
         "reverse_mode_gradient": {"compile_s": b_compile, "run_s": b_run, "ratio_to_forward": b_run / f_run,
                                   "wrt": "(gamma, K_r, eta_a, eta_b) of the surface-mean RMSEx + 0.1 RMSu"},
+        "forward_mode_gradient": {"compile_s": j_compile, "run_s": j_run, "ratio_to_forward": j_run / f_run,
+                                  "max_abs_diff_vs_reverse": grad_agreement,
+                                  "note": "jax.jacfwd: 4 tangents carried through one pass; the cheaper choice for a few gains"},
+        "sharded": sharded,
         "environment": {"jax": jax.__version__, "device": str(jax.devices()[0]), "python": platform.python_version(),
                         "cpu_count": os.cpu_count(), "date": time.strftime("%Y-%m-%d")},
     }
@@ -103,6 +135,10 @@ def main():
     print(f"forward: compile {f_compile:.1f} s, run {f_run:.3f} s, {steps / f_run:,.0f} sim-steps/s, "
           f"{report['speedup_vs_numpy_loop']:.0f}x the NumPy per-step loop ({numpy_us:.1f} us/step)")
     print(f"reverse-mode gradient: run {b_run:.3f} s = {b_run / f_run:.2f}x the forward run (compile {b_compile:.1f} s)")
+    print(f"forward-mode gradient: run {j_run:.3f} s = {j_run / f_run:.2f}x the forward run (max |diff| {grad_agreement:.1e})")
+    if sharded:
+        print(f"sharded over {sharded['devices']} devices: run {sharded['run_s']:.3f} s, {sharded['speedup_vs_numpy_loop']:.0f}x the "
+              f"NumPy loop; reverse-mode {sharded['reverse_mode_gradient']['ratio_to_forward']:.2f}x its forward")
     print(f"wrote {args.out}")
 
 

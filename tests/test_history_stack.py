@@ -83,3 +83,51 @@ def test_min_eigenvalue_matches_lapack(r):
     ours = np.asarray(jax.jit(jax.vmap(min_eigenvalue))(H))
     ref = np.linalg.eigvalsh(np.asarray(H))
     np.testing.assert_allclose(ours, ref[:, 0], atol=1e-12 * np.max(ref))
+
+
+def _brute_force_record(stack, regressor, target, threshold):
+    """The replacement rule written out directly: rebuild every trial stack (the pre-rank-one form)."""
+    regressor = jnp.reshape(regressor, stack.last.shape)
+    norm = jnp.linalg.norm(regressor)
+    novelty = jnp.sum((regressor - stack.last) ** 2) / jnp.maximum(norm, 1e-9)
+    ok = (norm > 1e-9) & (~stack.has_last | (novelty >= threshold))
+    full = jnp.all(stack.mask)
+    trial = jnp.stack([HistoryStack(stack.regressors.at[j].set(regressor), stack.targets, stack.mask, stack.last,
+                                    stack.has_last).sigma_min() for j in range(stack.capacity)])
+    best = jnp.argmax(trial)
+    slot = jnp.where(full, best, jnp.argmin(stack.mask))
+    accepted = ok & (~full | (trial[best] > stack.sigma_min()))
+    put = lambda buf, v: jnp.where(accepted, buf.at[slot].set(v), buf)
+    return HistoryStack(put(stack.regressors, regressor), put(stack.targets, jnp.reshape(target, (-1,))), put(stack.mask, True),
+                        jnp.where(accepted, regressor, stack.last), stack.has_last | accepted), accepted
+
+
+@pytest.mark.parametrize("q, r", [(1, 2), (2, 3)])
+def test_record_matches_brute_force_replacement(q, r, getkey):
+    regs = jax.random.normal(getkey(), (80, q, r))
+    targets = jax.random.normal(getkey(), (80, q))
+
+    def run(record):
+        def body(s, item):
+            s, accepted = record(s, item[0], item[1], 0.05)
+            return s, accepted
+        return jax.lax.scan(body, HistoryStack.empty(4, (q, r)), (regs, targets))
+
+    fast, fast_accepted = jax.jit(lambda: run(lambda s, *a: s.record(*a)))()
+    slow, slow_accepted = jax.jit(lambda: run(_brute_force_record))()
+    np.testing.assert_array_equal(fast_accepted, slow_accepted)
+    assert int(np.sum(fast_accepted)) > 8  # replacements happened
+    np.testing.assert_allclose(fast.regressors, slow.regressors, rtol=0, atol=0)
+    np.testing.assert_array_equal(fast.mask, slow.mask)
+
+
+def test_history_term_equals_sum_of_residual_products(getkey):
+    stack = HistoryStack.empty(6, (2, 3))
+    for _ in range(4):
+        stack, _ = stack.record(jax.random.normal(getkey(), (2, 3)), jax.random.normal(getkey(), (2,)), 0.0)
+    theta = jax.random.normal(getkey(), (3,))
+    direct = jnp.einsum("mqr,mq->r", stack.regressors, stack.residuals(theta))
+    np.testing.assert_allclose(stack.history_term(theta), direct, rtol=1e-12, atol=1e-14)
+    H, b = stack.normal_equations()
+    np.testing.assert_allclose(H, stack.information())
+    assert int(stack.count) == 4  # empty slots contribute nothing to b

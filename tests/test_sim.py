@@ -11,7 +11,8 @@ import pytest
 
 import qpclbf_jax as qj
 from qpclbf_jax.plants import InvertedPendulum
-from qpclbf_jax.sim import RectangularPush, simulate
+from qpclbf_jax.certificates import rapid_exponential_clf
+from qpclbf_jax.sim import RectangularPush, SinusoidReference, simulate
 from qpclbf_jax.testing import numpy_baseline_loop
 
 from .helpers import make_qp_clbf, make_qp_clf
@@ -234,3 +235,22 @@ def test_unroll_gives_identical_results():
     b = simulate(InvertedPendulum().perturbed(0.2, 0.1), controller, jnp.zeros(2), t_final=0.3, dt=1e-3, save_every=30, unroll=4)
     np.testing.assert_array_equal(np.asarray(a.final_x), np.asarray(b.final_x))
     np.testing.assert_array_equal(np.asarray(a.xs), np.asarray(b.xs))
+
+
+def test_checkpoint_modes_give_identical_gradients():
+    from qpclbf_jax.controllers import QPARCLF
+
+    ctrl = QPARCLF(reference=SinusoidReference(0.5, 1.0), model=InvertedPendulum(), clf=rapid_exponential_clf(jnp.eye(2), 2.0),
+                   robust_gain=1.2, slack_weight=100.0, u_max=3.0, eta_a=1.0, eta_b=1.0, theta0=jnp.array([1.0, -1.0]))
+    plant = InvertedPendulum().perturbed(0.3, -0.2)
+
+    def cost(gain, checkpoint):
+        c = eqx.tree_at(lambda c: c.robust_gain, ctrl, gain)
+        m = simulate(plant, c, jnp.zeros(2), t_final=0.4, dt=1e-3, save_every=50, checkpoint=checkpoint).metrics
+        return m.rmse[0] + 0.1 * m.rms_u[0]
+
+    grads = [jax.jit(jax.grad(lambda g, ck=ck: cost(g, ck)))(1.2) for ck in (False, "block", "step")]
+    np.testing.assert_allclose(grads[1], grads[0], rtol=1e-12)
+    np.testing.assert_allclose(grads[2], grads[0], rtol=1e-12)
+    with pytest.raises(ValueError, match="checkpoint"):
+        simulate(plant, ctrl, jnp.zeros(2), t_final=0.1, dt=1e-3, checkpoint="always")

@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
-from .._misc import as_float, as_inexact, small_einsum
+from .._misc import as_float, as_inexact
 from ._checks import check_positive, check_shape, check_square, check_symmetric, is_concrete
 from ._pwmnc import pwmnc
 from ._riccati import integrator_chain, rapid_exponential_scaling, solve_care
@@ -155,11 +155,8 @@ class AbstractCLF(eqx.Module):
 
 
 def _quadratic_lie_derivatives(P, F, G, xi):
-    # Elementwise contractions (small_einsum): these run at every RK4 stage of every member.
-    P_xi = small_einsum("ij,j->i", P, xi)
-    LFV = 2.0 * small_einsum("i,ij,j->", P_xi, F, xi)
-    LGV = 2.0 * (small_einsum("i,i->", P_xi, G) if G.ndim == 1 else small_einsum("i,im->m", P_xi, G))
-    return LFV, LGV
+    P_xi = P @ xi
+    return 2.0 * P_xi @ (F @ xi), 2.0 * P_xi @ G
 
 
 def _block_sizes(G) -> tuple[int, int]:
@@ -255,7 +252,7 @@ class RESCLF(AbstractCLF):
     def value(self, xi: Float[ArrayLike, " n"]) -> Float[Array, ""]:
         r"""$V_\gamma = \xi^TP_\gamma\xi$ (2.28)."""
         xi = as_inexact(xi)
-        return small_einsum("i,ij,j->", xi, self.P_gamma, xi)
+        return xi @ self.P_gamma @ xi
 
     def lie_derivatives(self, xi: Float[ArrayLike, " n"]) -> tuple[Float[Array, ""], Float[Array, " *m"]]:
         r"""$L_FV_\gamma = \xi^T(P_\gamma F + F^TP_\gamma)\xi$ and $L_GV_\gamma = 2\xi^TP_\gamma G$ (2.32)."""
@@ -303,7 +300,7 @@ class QuadraticCLF(AbstractCLF):
     def value(self, xi: Float[ArrayLike, " n"]) -> Float[Array, ""]:
         r"""$V = \xi^TP\xi$ (3.23), (5.14)."""
         xi = as_inexact(xi)
-        return small_einsum("i,ij,j->", xi, self.P, xi)
+        return xi @ self.P @ xi
 
     def lie_derivatives(self, xi: Float[ArrayLike, " n"]) -> tuple[Float[Array, ""], Float[Array, " *m"]]:
         r"""$L_FV = \xi^T(PF + F^TP)\xi$, $L_GV = 2\xi^TPG$ (3.25), (5.16)."""

@@ -19,7 +19,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
-from .._misc import as_float, small_einsum
+from .._misc import as_float
 from ..certificates import RESCLF
 from ..estimators import KinematicKalmanFilter, SmootherState
 from ..laws import HistoryStack
@@ -165,9 +165,8 @@ class QPARCLF(AbstractController):
         phi = self.model.regressor(x)
         _, LGV = self.clf.lie_derivatives(xi)
         xi_PG = 0.5 * LGV  # ξᵀP_γG = ½ L_GV (spec §4.2)
-        stack = discrete.stack
-        residuals = stack.residuals(theta_hat)[:, 0]  # ε̂_i with the current θ̂ (2.42)
-        cl_term = small_einsum("mr,m->r", stack.regressors[:, 0, :], residuals)
+        # Σ_i Φ_i ε̂_i with ε̂_i recomputed from the current θ̂ (2.42), as H θ̂ - b (the stack is held).
+        cl_term = discrete.stack.history_term(theta_hat)
         return -self.eta_a * phi * xi_PG - self.eta_b * cl_term
 
 

@@ -20,7 +20,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
-from .._misc import as_float, as_inexact, small_einsum
+from .._misc import as_float, as_inexact
 from ._history_stack import HistoryStack
 
 
@@ -49,7 +49,7 @@ class ConcurrentLearning(eqx.Module):
 
     def history_term(self, stack: HistoryStack, estimate: Float[Array, " p"]) -> Float[Array, " p"]:
         r"""$\sum_i\Phi_i^T\hat\varepsilon_i$ with the current estimate."""
-        return small_einsum("mqr,mq->r", stack.regressors, stack.residuals(estimate))
+        return stack.history_term(estimate)
 
     def derivative(self, estimate: Float[ArrayLike, " p"], instantaneous: Float[ArrayLike, " p"], stack: HistoryStack) -> Float[Array, " p"]:
         r"""$\dot{\hat\theta} = -\eta_a w - \eta_b\sum_i\Phi_i^T\hat\varepsilon_i$ ((2.41), (3.39))."""
@@ -62,9 +62,7 @@ class ConcurrentLearning(eqx.Module):
         estimate, instantaneous = as_inexact(estimate), as_inexact(instantaneous)
         p = estimate.shape[0]
         eta_b = jnp.broadcast_to(self.eta_history, (p,))
-        H = stack.information()
-        mask = stack.mask[:, None].astype(stack.targets.dtype)
-        b = jnp.einsum("mqr,mq->r", stack.regressors, stack.targets * mask)
+        H, b = stack.normal_equations()
         lhs = jnp.eye(p, dtype=H.dtype) + dt * eta_b[:, None] * H
         rhs = estimate + dt * (-self.eta_instant * instantaneous + eta_b * b)
         return jnp.linalg.solve(lhs, rhs)

@@ -121,8 +121,7 @@ class FilteredConcurrentLearning(eqx.Module):
     def rate(self, theta_hat: Float[Array, " p"], Y_hat: Float[Array, " p"], xi_PG: Float[Array, ""],
              stack: HistoryStack) -> Float[Array, " p"]:
         r"""$\dot{\hat\Theta}$ of (5.35): the TEB term $\hat Y\xi^TPG\,\mathrm{sgn}\,b$ plus the PEB term $\sum_iY_{f,i}\delta_i$."""
-        delta = self.prediction_errors(stack, theta_hat)
-        peb = jnp.einsum("mr,m->r", stack.regressors[:, 0, :], delta)
+        peb = stack.history_term(theta_hat)  # Σ_i Y_f,i δ_i = H Θ̂ - b with the current Θ̂ (the stack is held)
         return -self.gamma @ (Y_hat * xi_PG * self.sign_b + peb)
 
 

@@ -26,7 +26,6 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
-from .._misc import small_einsum
 
 _NORM_GUARD = 1e-9
 
@@ -34,7 +33,7 @@ _NORM_GUARD = 1e-9
 def _information(regressors, mask):
     # H = Σ_i mask_i Φ_iᵀ Φ_i  (r × r)
     weighted = regressors * mask[:, None, None].astype(regressors.dtype)
-    return small_einsum("mqr,mqs->rs", weighted, regressors)
+    return jnp.einsum("mqr,mqs->rs", weighted, regressors)
 
 
 def min_eigenvalue(H: Float[Array, "r r"], sweeps: int = 8) -> Float[Array, ""]:
@@ -138,9 +137,23 @@ class HistoryStack(eqx.Module):
         lam = jnp.linalg.eigvalsh(jax.lax.stop_gradient(self.information()))
         return jnp.sum((lam > rtol * jnp.maximum(lam[-1], 1e-300)).astype(jnp.int32))
 
+    def normal_equations(self) -> tuple[Float[Array, "r r"], Float[Array, " r"]]:
+        r"""$(H, b) = (\sum_i \Phi_i^T\Phi_i,\ \sum_i \Phi_i^Ty_i)$ over the stored points.
+
+        $\sum_i \Phi_i^T(\Phi_i\hat\theta - y_i) = H\hat\theta - b$ for any estimate, so a law evaluated at
+        every RK4 stage with the stack held costs $O(r^2)$ per stage instead of $O(mqr)$.
+        """
+        weight = self.mask[:, None].astype(self.targets.dtype)
+        return self.information(), jnp.einsum("mqr,mq->r", self.regressors, self.targets * weight)
+
+    def history_term(self, parameters: Float[Array, " r"]) -> Float[Array, " r"]:
+        r"""$\sum_i \Phi_i^T\hat\varepsilon_i = H\hat\theta - b$, with the *current* estimate."""
+        H, b = self.normal_equations()
+        return H @ parameters - b
+
     def residuals(self, parameters: Float[Array, " r"]) -> Float[Array, "m q"]:
         """$\\Phi_i\\hat\\theta - y_i$ for every slot (zero in empty slots), with the *current* estimate."""
-        predicted = small_einsum("mqr,r->mq", self.regressors, parameters)
+        predicted = jnp.einsum("mqr,r->mq", self.regressors, parameters)
         return jnp.where(self.mask[:, None], predicted - self.targets, 0.0)
 
     def record(

@@ -4,7 +4,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
-from .._misc import as_float, as_inexact, small_einsum
+from .._misc import as_float, as_inexact
 from ._base import AbstractSecondOrderPlant
 
 NOMINAL_THETA = (1.0, -1.0)
@@ -38,7 +38,7 @@ class InvertedPendulum(AbstractSecondOrderPlant):
 
     def drift(self, x):
         """$f(x) = \\theta^T\\Phi(x)$."""
-        return small_einsum("r,r->", self.theta, self.regressor(x))
+        return jnp.dot(self.theta, self.regressor(x))
 
     def input_gain(self, x):
         """The constant control coefficient $b$."""

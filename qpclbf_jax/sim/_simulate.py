@@ -111,7 +111,7 @@ def simulate(
     metrics_window: tuple[float, float] = (0.0, math.inf),
     divergence_bound: float = 1e6,
     t0: float = 0.0,
-    checkpoint: bool = False,
+    checkpoint: bool | str = False,
     control: str = "zoh",
     unroll: int = 1,
 ) -> Trajectory:
@@ -141,8 +141,13 @@ def simulate(
         metrics_window: `(t_start, t_end)`: only samples with $t_{start} \le t_k \le t_{end}$ enter the metrics.
         divergence_bound: If $\|x\|_\infty$ exceeds it (or $x$ is not finite) the run is frozen and flagged.
         t0: Initial time.
-        checkpoint: If True, `jax.checkpoint` each saved block, so reverse mode stores one carry per
-            block instead of every step (memory for long horizons; recomputes the forward pass once).
+        checkpoint: Rematerialisation for reverse mode. `False` (default): every step's
+            intermediates are stored. `True` or `"block"`: `jax.checkpoint` each saved block, so
+            reverse mode stores one carry per block (memory for long horizons; recomputes the
+            forward pass once). `"step"`: `jax.checkpoint` each control step, so the tape holds
+            only the carry of every step; the step is recomputed inside the backward pass. On CPU
+            this is usually the fastest reverse mode too, because a step has many small
+            intermediates, each of which would otherwise be written to the tape by its own kernel.
 
         control: `"zoh"` (default): sampled-data control, held between samples, as the thesis's
             experiments run. `"continuous"`: the control law is re-evaluated at every solver
@@ -161,6 +166,8 @@ def simulate(
             whole number of periods, or a `save_every` that does not divide the number of steps.
     """
     num_steps = _validate(plant, controller, x0, t_final, dt, substeps, save_every, divergence_bound)
+    if checkpoint not in (False, True, "block", "step"):
+        raise ValueError(f"simulate: `checkpoint` must be False, True, 'block' or 'step', got {checkpoint!r}.")
     if not isinstance(unroll, int) or unroll < 1:
         raise ValueError(f"simulate: `unroll` must be an int >= 1, got {unroll!r}.")
     if control not in ("zoh", "continuous"):
@@ -170,7 +177,7 @@ def simulate(
     return _simulate(
         plant, controller, jnp.asarray(x0), disturbance, measurement_noise, solver,
         num_steps, float(dt), substeps, save_every, tuple(float(w) for w in metrics_window),
-        float(divergence_bound), float(t0), bool(checkpoint), control == "continuous", unroll,
+        float(divergence_bound), float(t0), {False: False, True: "block"}.get(checkpoint, checkpoint), control == "continuous", unroll,
     )
 
 
@@ -214,6 +221,9 @@ def _simulate(plant, controller, x0, disturbance, measurement_noise, solver, num
         record = (t, x, u, diag, continuous, discrete)
         return (x_new, continuous_new, discrete, acc, diverged_new), record
 
+    if checkpoint == "step":
+        step = jax.checkpoint(step)
+
     def block(carry, block_index):
         first = block_index * save_every
         carry, record = step(carry, first)
@@ -222,7 +232,7 @@ def _simulate(plant, controller, x0, disturbance, measurement_noise, solver, num
                                     unroll=min(unroll, save_every - 1))
         return carry, record
 
-    if checkpoint:
+    if checkpoint == "block":
         block = jax.checkpoint(block)
     carry0 = (x0, continuous0, discrete0, acc0, jnp.asarray(False))
     num_blocks = num_steps // save_every
