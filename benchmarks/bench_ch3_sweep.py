@@ -10,8 +10,11 @@ linearly in members × steps.
 """
 
 import argparse
+import json
+import os
 import platform
 import time
+from pathlib import Path
 
 import jax
 
@@ -131,6 +134,7 @@ def main():
     parser.add_argument("--numpy-seconds", type=float, default=2.0, help="simulated seconds of the NumPy loop")
     parser.add_argument("--numpy-members", type=int, default=1)
     parser.add_argument("--quick", action="store_true", help="smoke run (2 x 2 members, 0.5 s, NumPy 0.2 s); overrides the sizes")
+    parser.add_argument("--out", default=str(Path(__file__).parent / "results" / "ch3_sweep.json"))
     args = parser.parse_args()
     if args.quick:
         args.members_unc, args.members_push, args.t_final, args.numpy_seconds, args.numpy_members = 2, 2, 0.5, 0.2, 1
@@ -164,6 +168,22 @@ def main():
           f"extrapolated sweep time {members * steps / np_rate:,.0f} s")
     print(f"speed-up (vmapped run vs NumPy loop, same machine): {rate / np_rate:,.0f}x; including compile: "
           f"{members * steps / first / np_rate:,.0f}x")
+    report = {
+        "benchmark": "Ch.3 QP-IRCLF foot-leg uncertainty x push sweep (scenario ch3-sweep-foot-leg, variant 1)",
+        "members": members, "grid": f"{unc.size} uncertainty levels x {pushes.size} pushes", "t_final": args.t_final, "dt": 1e-3,
+        "sim_steps": members * steps, "dtype": "float64", "quick": args.quick,
+        "jax": {"first_call_s": first, "run_s": run, "compile_s_estimate": first - run, "sim_steps_per_s": rate,
+                "falls": int(np.sum(out["fell"]))},
+        "numpy_per_step_loop": {"sim_steps_per_s": np_rate, "extrapolated_sweep_s": members * steps / np_rate,
+                                "note": f"{args.numpy_members} member(s) x {args.numpy_seconds} s simulated, extrapolated linearly"},
+        "speedup_vs_numpy_loop": rate / np_rate,
+        "speedup_incl_compile": members * steps / first / np_rate,
+        "environment": {"jax": jax.__version__, "device": str(jax.devices()[0]), "python": platform.python_version(),
+                        "cpu_count": os.cpu_count(), "date": time.strftime("%Y-%m-%d")},
+    }
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(report, indent=1))
+    print(f"wrote {args.out}")
 
 
 if __name__ == "__main__":

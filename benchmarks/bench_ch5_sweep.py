@@ -8,6 +8,7 @@ import argparse
 import json
 import platform
 import time
+from pathlib import Path
 
 import jax
 
@@ -52,7 +53,7 @@ def main():
     parser.add_argument("--dt", type=float, default=1e-3)
     parser.add_argument("--record-period", type=float, default=0.01)
     parser.add_argument("--sizes", type=int, nargs="+", default=[10, 100, 1000])
-    parser.add_argument("--out", default=None)
+    parser.add_argument("--out", default=str(Path(__file__).parent / "results" / "ch5_sweep.json"))
     args = parser.parse_args()
     t_final, sizes = (1.0, [8, 64]) if args.quick else (args.t_final, args.sizes)
     steps = round(t_final / args.dt)
@@ -73,7 +74,7 @@ def main():
         print(f"{n:>6} members: compile {compile_s:6.1f} s, run {run_s:7.2f} s, {n / run_s:8.2f} sims/s, "
               f"{n * steps / run_s:12,.0f} steps/s, median final rel. error {float(jnp.median(err)):.2e}")
     info = {"device": str(jax.devices()[0]), "dtype": "float64", "jax": jax.__version__, "equinox": eqx.__version__,
-            "python": platform.python_version(), "t_final": t_final, "dt": args.dt, "record_period": args.record_period,
+            "python": platform.python_version(), "quick": args.quick, "t_final": t_final, "dt": args.dt, "record_period": args.record_period,
             "rows": rows}
     print(json.dumps({k: v for k, v in info.items() if k != "rows"}))
     if args.out:

@@ -16,6 +16,23 @@ def _load(name):
     return json.loads(path.read_text()) if path.exists() else None
 
 
+def _find(data, key):
+    """The first value of `key` in a nested JSON document (depth first), or None."""
+    if isinstance(data, dict):
+        if key in data and isinstance(data[key], (int, float)):
+            return data[key]
+        for value in data.values():
+            found = _find(value, key)
+            if found is not None:
+                return found
+    elif isinstance(data, list):
+        for value in data:
+            found = _find(value, key)
+            if found is not None:
+                return found
+    return None
+
+
 def rows():
     out = ["| benchmark | measured | ratio | where |", "|---|---|---|---|"]
     sweep = _load("sweep.json")
@@ -30,10 +47,49 @@ def rows():
     if arclf:
         f = arclf["jax_forward"]
         g = arclf["reverse_mode_gradient"]
+        fm = arclf.get("forward_mode_gradient")
+        where = f"{arclf['environment']['device']}, {arclf['environment']['cpu_count']} cores"
+        grads = f"reverse-mode gradient {g['ratio_to_forward']:.1f}× the forward run" + (
+            f", forward-mode (jacfwd, 4 gains) {fm['ratio_to_forward']:.1f}×" if fm else "")
         out.append(f"| QP-ARCLF {arclf['grid']} surface, {arclf['t_final']:g} s at {1 / arclf['dt']:g} Hz, float64 | "
                    f"run {f['run_s']:.2f} s (compile {f['compile_s']:.1f} s), {f['sim_steps_per_s'] / 1e6:.2f} M sim-steps/s | "
-                   f"**{arclf['speedup_vs_numpy_loop']:.0f}×** the NumPy per-step loop; reverse-mode gradient {g['ratio_to_forward']:.1f}× the forward run | "
-                   f"{arclf['environment']['device']} |")
+                   f"**{arclf['speedup_vs_numpy_loop']:.0f}×** the NumPy per-step loop "
+                   f"({arclf['numpy_per_step_loop']['us_per_step']:.0f} µs/step); {grads} | {where} |")
+        sh = arclf.get("sharded")
+        if sh:
+            out.append(f"| QP-ARCLF {arclf['grid']} surface, float64 sharded over {sh['devices']} devices | "
+                       f"run {sh['run_s']:.2f} s, {sh['sim_steps_per_s'] / 1e6:.2f} M sim-steps/s | "
+                       f"**{sh['speedup_vs_numpy_loop']:.0f}×** the NumPy per-step loop; reverse-mode gradient "
+                       f"{sh['reverse_mode_gradient']['ratio_to_forward']:.1f}× its forward run | {where} |")
+    ch3 = _load("ch3_sweep.json")
+    if ch3 and not ch3.get("quick"):
+        j = ch3["jax"]
+        out.append(f"| Ch.3 QP-IRCLF foot-leg sweep, {ch3['members']} members ({ch3['grid']}), {ch3['t_final']:g} s at "
+                   f"{1 / ch3['dt']:g} Hz, float64 | run {j['run_s']:.1f} s (compile ~{j['compile_s_estimate']:.0f} s), "
+                   f"{j['sim_steps_per_s'] / 1e6:.2f} M sim-steps/s | **{ch3['speedup_vs_numpy_loop']:.0f}×** the NumPy per-step loop "
+                   f"({ch3['numpy_per_step_loop']['note']}) | {ch3['environment']['device']}, {ch3['environment']['cpu_count']} cores |")
+    ch5 = _load("ch5_sweep.json")
+    if ch5 and not ch5.get("quick"):
+        for r in ch5.get("rows", []):
+            out.append(f"| Ch.5 FCL QP-CLBF Case 3 sweep, {r['members']:,} members, {ch5['t_final']:g} s at {1 / ch5['dt']:g} Hz | "
+                       f"run {r['run_s']:.2f} s (compile {r['compile_s']:.1f} s), {r['sim_steps_per_s'] / 1e6:.2f} M sim-steps/s | — | "
+                       f"{ch5['device']} |")
+    known = {"sweep.json", "arclf_surface.json", "ch3_sweep.json", "ch5_sweep.json", "qp.json", "qp_quick.json"}
+    for path in sorted(RESULTS.glob("*.json")):  # benchmarks added later: a generic row from their own fields
+        if path.name in known or "quick" in path.stem:
+            continue
+        data = json.loads(path.read_text())
+        if data.get("quick"):
+            continue
+        speed = _find(data, "speedup_vs_numpy_loop")
+        rate = _find(data, "sim_steps_per_s")
+        run = _find(data, "run_s")
+        measured = ", ".join(x for x in (f"run {run:.3g} s" if run is not None else "",
+                                         f"{rate / 1e6:.2f} M sim-steps/s" if rate is not None else "") if x)
+        ratio = f"**{speed:.0f}×** the NumPy per-step loop" if speed is not None else "—"
+        env = data.get("environment", {})
+        out.append(f"| {data.get('benchmark', path.stem)} | {measured or '—'} | {ratio} | "
+                   f"{env.get('device', data.get('device', '?'))} |")
     qp = _load("qp.json")
     if qp:
         for r in qp["results"]:

@@ -21,6 +21,11 @@ def main(argv=None) -> int:
     run.add_argument("--quick", action="store_true", help="reduced horizon and grid, for smoke tests")
     run.add_argument("--float32", action="store_true", help="run in float32 instead of float64")
     run.add_argument("--quiet", action="store_true", help="no progress messages")
+    rep = sub.add_parser("reproduce", help="run every registered thesis experiment and write <out>/report.md")
+    rep.add_argument("--out", default="reproduction", help="report folder (default: ./reproduction)")
+    rep.add_argument("--chapter", type=int, default=None, help="only this thesis chapter")
+    rep.add_argument("--quick", action="store_true", help="reduced horizons and grids (a smoke run, not the thesis comparison)")
+    rep.add_argument("--quiet", action="store_true", help="no progress messages")
     sub.add_parser("list", help="list the shipped scenarios")
     check = sub.add_parser("check", help="validate a scenario file without running it")
     check.add_argument("scenario")
@@ -28,6 +33,21 @@ def main(argv=None) -> int:
 
     from .experiments import Progress, available_scenarios, load_scenario, run_scenario
 
+    if args.command == "reproduce":
+        from .experiments import reproduce
+
+        _enable_x64()
+        try:
+            report = reproduce(args.out, chapter=args.chapter, quick=args.quick, progress=Progress(enabled=not args.quiet))
+        except ValueError as err:
+            print(f"qpclbf: {err}", file=sys.stderr)
+            return 2
+        failed = [e["name"] for e in report["experiments"] if e["status"] != "ok"]
+        print(f"wrote {args.out}/report.md: {len(report['experiments'])} experiments, "
+              f"{sum(e['claims_held'] for e in report['experiments'])} claims held, "
+              f"{sum(e['claims_not_held'] for e in report['experiments'])} not held"
+              + (f"; FAILED: {', '.join(failed)}" if failed else ""))
+        return 1 if failed else 0
     if args.command == "list":
         for name in available_scenarios():
             s = load_scenario(name)

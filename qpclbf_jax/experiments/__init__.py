@@ -8,3 +8,4 @@ from ._schema import (
     load_scenario as load_scenario,
     parse_scenario as parse_scenario,
 )
+from ._reproduce import registered_experiments as registered_experiments, reproduce as reproduce, scenario_chapter as scenario_chapter
