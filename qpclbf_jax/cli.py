@@ -1,6 +1,7 @@
 """The `qpclbf` command: run a shipped scenario (or a scenario file) and write its results."""
 
 import argparse
+import os
 import sys
 
 
@@ -25,6 +26,7 @@ def main(argv=None) -> int:
     rep.add_argument("--out", default="reproduction", help="report folder (default: ./reproduction)")
     rep.add_argument("--chapter", type=int, default=None, help="only this thesis chapter")
     rep.add_argument("--quick", action="store_true", help="reduced horizons and grids (a smoke run, not the thesis comparison)")
+    rep.add_argument("--jobs", type=int, default=None, help="experiments run at once, one process each (default: CPU count)")
     rep.add_argument("--quiet", action="store_true", help="no progress messages")
     sub.add_parser("list", help="list the shipped scenarios")
     check = sub.add_parser("check", help="validate a scenario file without running it")
@@ -38,7 +40,9 @@ def main(argv=None) -> int:
 
         _enable_x64()
         try:
-            report = reproduce(args.out, chapter=args.chapter, quick=args.quick, progress=Progress(enabled=not args.quiet))
+            jobs = args.jobs if args.jobs is not None else (os.cpu_count() or 1)
+            report = reproduce(args.out, chapter=args.chapter, quick=args.quick, jobs=jobs,
+                               progress=Progress(enabled=not args.quiet))
         except ValueError as err:
             print(f"qpclbf: {err}", file=sys.stderr)
             return 2

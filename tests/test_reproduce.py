@@ -44,3 +44,14 @@ def test_quick_report_has_figure_table_claims_and_proposals(tmp_path, monkeypatc
     assert "Values the thesis leaves unstated" in text
     assert "Quick run" in text
     assert json.loads((tmp_path / "report.json").read_text())["quick"] is True
+
+
+def test_parallel_jobs_write_the_same_report_rows(tmp_path, monkeypatch):
+    monkeypatch.setattr(_reproduce, "available_scenarios", lambda: ["e2.2-baseline-surface", "e2.1-arclf-nominal"])
+    report = reproduce(tmp_path, quick=True, jobs=2)
+    # Report order (by chapter, then name), not the order in which the workers finished.
+    assert [e["name"] for e in report["experiments"]] == ["e2.1-arclf-nominal", "e2.2-baseline-surface"]
+    assert all(e["status"] == "ok" for e in report["experiments"]), (tmp_path / "report.md").read_text()
+    assert (tmp_path / "e2.2-baseline-surface" / "e2.2-baseline-surface.json").exists()
+    with pytest.raises(ValueError, match="jobs"):
+        reproduce(tmp_path, quick=True, jobs=0)

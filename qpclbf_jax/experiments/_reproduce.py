@@ -10,7 +10,9 @@ failing experiment is reported as FAILED with its error (never skipped), and the
 non-zero.
 """
 
+import concurrent.futures
 import json
+import multiprocessing
 import re
 import time
 import traceback
@@ -97,37 +99,85 @@ def _experiment_section(name, scenario, output, error, seconds, folder: Path) ->
     return lines
 
 
-def reproduce(out_dir, *, chapter: int | None = None, quick: bool = False, progress: Progress | None = None) -> dict:
+class _Prefixed(Progress):
+    """Progress messages of one experiment, tagged with its name (experiments may run in parallel)."""
+
+    def __init__(self, name, enabled):
+        super().__init__(enabled=enabled)
+        self.name = name
+
+    def __call__(self, message: str):
+        """Print `message` tagged with the experiment's name."""
+        super().__call__(f"{self.name}: {message}")
+
+
+def _run_one(name: str, folder: str, quick: bool, x64: bool, verbose: bool):
+    """Run one experiment; returns what the report needs (picklable), never raises."""
+    import jax
+
+    if x64:  # a spawned worker starts with JAX's defaults
+        jax.config.update("jax_enable_x64", True)
+    start = time.perf_counter()
+    try:
+        output = run_scenario(load_scenario(name), folder, quick=quick, progress=_Prefixed(name, verbose))
+        keep = {k: output[k] for k in ("table", "claims", "figures", "quick") if k in output}
+        return keep, None, time.perf_counter() - start
+    except Exception:  # one failing experiment must not hide the others; it is reported, and the exit code says so
+        return {}, traceback.format_exc(), time.perf_counter() - start
+
+
+def reproduce(out_dir, *, chapter: int | None = None, quick: bool = False, jobs: int = 1,
+              progress: Progress | None = None) -> dict:
     """Run every registered experiment (of `chapter`, or all) and write `report.md` + `report.json`.
 
     Args:
         out_dir: Folder for the report; each experiment writes into `out_dir/<name>/`.
         chapter: Only this thesis chapter (2, 3, 4 or 5 when shipped).
         quick: Run the reduced versions (`quick_version`).
+        jobs: Experiments run at once, each in its own process (most of a quick run is XLA compiling,
+            which is single-threaded, so `jobs = os.cpu_count()` is nearly that many times faster).
         progress: Progress reporter; a stderr one by default.
 
     Returns:
         The index written to `report.json`: per experiment its chapter, status, seconds, claim counts.
+
+    Raises:
+        ValueError: For an unknown chapter or `jobs < 1`.
     """
+    import jax
+
     progress = progress or Progress()
+    if not isinstance(jobs, int) or jobs < 1:
+        raise ValueError(f"reproduce: jobs must be an int >= 1, got {jobs!r}.")
     names = registered_experiments(chapter)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
+    x64 = bool(jax.config.jax_enable_x64)
+    results = {}
+    if jobs == 1:
+        for i, name in enumerate(names, 1):
+            progress(f"[{i}/{len(names)}] {name}")
+            results[name] = _run_one(name, str(out_dir / name), quick, x64, progress.enabled)
+            if results[name][1]:
+                progress(f"{name} FAILED:\n{results[name][1]}")
+    else:
+        # "spawn": a forked JAX process is not safe; each worker imports the package afresh.
+        context = multiprocessing.get_context("spawn")
+        with concurrent.futures.ProcessPoolExecutor(max_workers=min(jobs, len(names)), mp_context=context) as pool:
+            futures = {pool.submit(_run_one, name, str(out_dir / name), quick, x64, progress.enabled): name for name in names}
+            for done, future in enumerate(concurrent.futures.as_completed(futures), 1):
+                name = futures[future]
+                results[name] = future.result()
+                progress(f"[{done}/{len(names)}] {name} {'FAILED' if results[name][1] else 'done'} ({results[name][2]:.0f} s)")
+                if results[name][1]:
+                    progress(f"{name} FAILED:\n{results[name][1]}")
     sections: dict[int, list[str]] = {}
     index = []
-    for i, name in enumerate(names, 1):
+    for name in names:
         scenario = load_scenario(name)
-        progress(f"[{i}/{len(names)}] {name}: {scenario.title}")
         folder = out_dir / name
-        t0 = time.perf_counter()
-        output, error = {}, None
-        try:
-            output = run_scenario(scenario, folder, quick=quick, progress=progress)
-        except Exception:  # one failing experiment must not hide the others; it is reported, and the exit code says so
-            error = traceback.format_exc()
-            progress(f"{name} FAILED:\n{error}")
-        seconds = time.perf_counter() - t0
+        output, error, seconds = results[name]
         claims = output.get("claims") or []
         index.append({"name": name, "chapter": scenario_chapter(name), "figure": scenario.figure, "title": scenario.title,
                       "status": "failed" if error else "ok", "seconds": seconds,
@@ -140,7 +190,7 @@ def reproduce(out_dir, *, chapter: int | None = None, quick: bool = False, progr
     env = _environment()
     lines = ["# qpclbf_jax — reproduction report", "",
              f"{'Quick' if quick else 'Full'} run of {len(index)} registered thesis experiment(s)"
-             + (f" of Chapter {chapter}" if chapter else "") + f" in {total / 60:.1f} min; "
+             + (f" of Chapter {chapter}" if chapter else "") + f" in {total / 60:.1f} min ({jobs} at a time); "
              + ", ".join(f"{k} {v}" for k, v in env.items()) + ".", ""]
     if quick:
         lines += ["> **Quick run**: every horizon is cut to ≤ 5 s and every sweep to ≤ 3 points per axis, so the claims "
@@ -154,7 +204,7 @@ def reproduce(out_dir, *, chapter: int | None = None, quick: bool = False, progr
     for ch in sorted(sections):
         lines += [f"## {CHAPTER_TITLES.get(ch, f'Chapter {ch}')}", "", *sections[ch]]
     (out_dir / "report.md").write_text("\n".join(lines) + "\n")
-    report = {"quick": quick, "chapter": chapter, "seconds": total, "environment": env, "experiments": index}
+    report = {"quick": quick, "chapter": chapter, "jobs": jobs, "seconds": total, "environment": env, "experiments": index}
     (out_dir / "report.json").write_text(json.dumps(report, indent=1))
     progress(f"wrote {out_dir / 'report.md'} ({len(index)} experiments, {total / 60:.1f} min)")
     return report
