@@ -77,7 +77,9 @@ def _experiment_section(name, scenario, output, error, seconds, folder: Path) ->
         if figure.endswith(".png"):
             lines += [f"![{figure}]({name}/{figure})", ""]
         elif figure.endswith(".md") and path.exists():
-            lines += [f"**{figure}** (ours next to the thesis's):", "", path.read_text().rstrip(), ""]
+            # The runner's own headings become bold lines, so they do not break the report's outline.
+            body = [re.sub(r"^#+\s*(.*)$", r"**\1**", line) for line in path.read_text().rstrip().splitlines()]
+            lines += [f"**{figure}** (ours next to the thesis's):", "", *body, ""]
     lines += ["**Results** (from `" + f"{name}/{name}.json" + "`):", "", "```", output["table"].rstrip(), "```", ""]
     if scenario.thesis:
         lines += ["**The thesis reports:**", ""]
