@@ -145,6 +145,12 @@ class RBFNetworks(eqx.Module):
         mask[: max(k - 2, 0), d - 1] = 0.0
         return jnp.asarray(mask)
 
+    def feature(self, index: int, z) -> Float[Array, " nf1"]:
+        r"""$\Phi_s(z)$ of network `index` $= s - 2$ only (cheaper inside the nested JVPs)."""
+        zbar = self.input_mask()[index] * z / self.half_widths
+        gauss = jnp.exp(-jnp.sum((zbar[None, :] - self.centres[index]) ** 2, axis=-1) / self.width**2)
+        return jnp.concatenate([jnp.reshape(self.bias, (1,)).astype(gauss.dtype), gauss])
+
     def features(self, z) -> Float[Array, "k nf1"]:
         r"""$\Phi_s(z)$ for every network, shape $(2n-1, n_f+1)$."""
         zbar = self.input_mask() * (z / self.half_widths)[None, :]
@@ -327,13 +333,14 @@ class BacksteppingTVRQP(AbstractController):
         r"""$\hat f_s(z)$, $s = 2..2n$ (0 for $s = 1$ or without networks)."""
         if s < 2 or self.networks is None:
             return jnp.zeros((), z.dtype)
-        return theta.weights[s - 2] @ self._features(z)[s - 2]
+        return theta.weights[s - 2] @ self.networks.feature(s - 2, z)
 
-    def _laws(self, z, t, theta, errors, stacks, upto: int):
+    def _laws(self, z, t, theta, errors, moments, upto: int):
         r"""$\Lambda(z, t, \theta)$: (4.46) and (4.51) for the steps $s \le$ `upto`, zero for the others.
 
         The virtual input $z^d_{s+1}$ depends only on $k_{r,1..s}$ and $\hat P_{2..s}$, whose laws need $e_1..e_s$: so the
-        recursion never needs the rate of a parameter from a later step (no circularity).
+        recursion never needs the rate of a parameter from a later step (no circularity). `moments` $= (H_s, b_s)$ with
+        $H_s = \sum_l\Phi_l\Phi_l^T$, $b_s = \sum_l\Phi_ly_l$ over the stack, so the CL sum of (4.51) is $b_s - H_s\hat P_s$.
         """
         m = 2 * self.num_dof
         steps = np.arange(1, m + 1)
@@ -343,14 +350,25 @@ class BacksteppingTVRQP(AbstractController):
         kr_rate = jnp.where(steps <= upto, self.gain_rates * (proj - self.gain_leakage * theta.robust_gains), 0.0)
         if self.networks is None:
             return AdaptiveParameters(kr_rate, jnp.zeros_like(theta.weights))
-        phi = self._features(z)
-        e_net = e[1:]  # e_s for s = 2..2n
-        cl = jax.vmap(lambda st, w: -jnp.sum(st.regressors[:, 0, :] * st.residuals(w), axis=0))(stacks, theta.weights)
-        w_rate = self.adaptation_gain * (phi * e_net[:, None] + cl - self.leakage * theta.weights)
-        w_rate = jnp.where((steps[1:] <= upto)[:, None], w_rate, 0.0)
-        return AdaptiveParameters(kr_rate, w_rate)
+        H, b = moments
+        rows = []
+        for s in range(2, m + 1):
+            if s > upto:
+                rows.append(jnp.zeros_like(theta.weights[s - 2]))
+                continue
+            w = theta.weights[s - 2]
+            phi = self.networks.feature(s - 2, z)
+            rows.append(self.adaptation_gain * (phi * e[s - 1] + b[s - 2] - H[s - 2] @ w - self.leakage * w))
+        return AdaptiveParameters(kr_rate, jnp.stack(rows))
 
-    def virtual_input_functions(self, stacks, count: int | None = None):
+    @staticmethod
+    def cl_moments(stacks):
+        r"""$(H_s, b_s)$ of every stack: $\sum_l\Phi_l\Phi_l^T$ and $\sum_l\Phi_ly_l$ over the stored points."""
+        H = jax.vmap(lambda st: st.information())(stacks)
+        b = jax.vmap(lambda st: jnp.einsum("mr,m->r", st.regressors[:, 0, :], jnp.where(st.mask, st.targets[:, 0], 0.0)))(stacks)
+        return H, b
+
+    def virtual_input_functions(self, moments, count: int | None = None):
         r"""`([z^d_1, ..., z^d_count], errors_upto)`, generated for this $n$ (spec §3.1–3.2); `count` defaults to $2n$.
 
         Each $z^d_{s+1}$ is a function `(z, t, theta) -> scalar` containing one JVP of $z^d_s$ (the exact $\dot z^d_{s,k}$);
@@ -369,7 +387,7 @@ class BacksteppingTVRQP(AbstractController):
 
             def zd_next(z, t, th, s=s, prev=prev):
                 e_s = z[s - 1] - prev(z, t, th)
-                known_rate = self.known_rate(prev, z, t, th, stacks, s - 1, jnp.zeros((), z.dtype))
+                known_rate = self.known_rate(prev, z, t, th, moments, s - 1, jnp.zeros((), z.dtype))
                 fk = self.model.known_functions(z)[s // 2 - 1] if s % 2 == 0 else 0.0
                 return (known_rate - fk - self._estimate(s, z, th) - self.gains[s - 1] * e_s
                         - th.robust_gains[s - 1] * jnp.tanh(e_s / self.widths[s - 1]))
@@ -377,7 +395,7 @@ class BacksteppingTVRQP(AbstractController):
             fns.append(zd_next)
         return fns, errors_upto
 
-    def known_rate(self, zd, z, t, theta, stacks, upto, u_n):
+    def known_rate(self, zd, z, t, theta, moments, upto, u_n):
         r"""$\dot z^d_{s,k}$ along $f_{nom}(z, u_n)$, $\partial_t$ and $\Lambda$ (one exact JVP, spec §3.2).
 
         `upto` is the last step whose parameters `zd` depends on: their laws need $e_1..e_{upto}$.
@@ -385,8 +403,8 @@ class BacksteppingTVRQP(AbstractController):
         if upto == 0:
             errors = []
         else:
-            errors = self.virtual_input_functions(stacks, upto)[1](upto)(z, t, theta)
-        rates = self._laws(z, t, theta, errors, stacks, upto)
+            errors = self.virtual_input_functions(moments, upto)[1](upto)(z, t, theta)
+        rates = self._laws(z, t, theta, errors, moments, upto)
         tangent = (self.model.nominal_field(z, u_n), jnp.ones_like(t), rates)
         return jax.jvp(zd, (z, t, theta), tangent)[1]
 
@@ -403,6 +421,27 @@ class BacksteppingTVRQP(AbstractController):
         own = jnp.stack([residual[s // 2 - 1] if s % 2 == 0 else jnp.zeros((), z.dtype) for s in range(2, m + 1)])
         return own - zd_u[1:]
 
+    def gain_step(self, gains, errors):
+        r"""One sample of (4.46) for every $k_{ri}$: forward Euler, backward Euler where it would cross $k_{r,\max}$.
+
+        With $y = e\tanh(e/a) \ge 0$ the projected law is $\dot k = l(y(1-g(k)) - \sigma k)$ once $g > 0$, which is stiff
+        for large $y$: a forward-Euler step from below $k_{r,\max}$ can jump past $k_{r,\max}\sqrt{1+\nu}$ (it did for the
+        $n = 3$ chain's first samples). There the backward-Euler step is used, the positive root of
+        $k^+ = k + \Delta t\,l\big(y(1 - g(k^+)) - \sigma k^+\big)$, which never passes $k_{r,\max}\sqrt{1+\nu}$ (spec §15 [P]).
+        """
+        y = errors * jnp.tanh(errors / self.widths)
+        K2 = self.gain_bound**2
+        proj = jax.vmap(projection, in_axes=(0, 0, None, None))(gains, y, self.gain_bound, self.gain_tolerance)
+        explicit = gains + self.dt * self.gain_rates * (proj - self.gain_leakage * gains)
+        dly = self.dt * self.gain_rates * y
+        a = dly / (self.gain_tolerance * K2)
+        b = 1.0 + self.dt * self.gain_rates * self.gain_leakage
+        c = -(gains + dly * (1.0 + 1.0 / self.gain_tolerance))
+        safe_a = jnp.where(a > 0, a, 1.0)
+        implicit = (-b + jnp.sqrt(b**2 - 4.0 * safe_a * c)) / (2.0 * safe_a)
+        crossing = (y > 0) & (gains >= 0) & (explicit > self.gain_bound) & (a > 0)
+        return jnp.where(crossing, implicit, explicit)
+
     # ------------------------------------------------------------------ one sample
     def init(self, t0, x0):
         """$k_{ri}(0)$, $\\hat P_f(0) = 0$, empty stacks, KF at the first measurement."""
@@ -418,14 +457,14 @@ class BacksteppingTVRQP(AbstractController):
                                      targets=jnp.zeros((m - 1,), dtype), barrier_gain=jnp.zeros((2,), dtype),
                                      disturbance_estimate=zero, beta=zero)
 
-    def evaluate(self, t, z, theta, stacks, disturbance_estimate):
+    def evaluate(self, t, z, theta, moments, disturbance_estimate):
         r"""Steps 3–5 of spec §10 at a sample: `(u, v, rho_r, status, errors, extras)` (pure; used by `sample` and tests)."""
         n, m = self.num_dof, 2 * self.num_dof
-        fns, errors_upto = self.virtual_input_functions(stacks)
+        fns, errors_upto = self.virtual_input_functions(moments)
         errors = errors_upto(m)(z, t, theta)
         e_last = errors[-1]
         zero = jnp.zeros((), z.dtype)
-        a0 = self.known_rate(fns[-1], z, t, theta, stacks, m - 1, zero)
+        a0 = self.known_rate(fns[-1], z, t, theta, moments, m - 1, zero)
         # beta = d z^d_2n / d z_2n (spec §3.3): the coefficient of b0 u in the known rate.
         unit = jnp.zeros_like(z).at[-1].set(1.0)
         beta = jax.jvp(fns[-1], (z, t, theta), (unit, jnp.zeros_like(t), jax.tree_util.tree_map(jnp.zeros_like, theta)))[1]
@@ -478,23 +517,21 @@ class BacksteppingTVRQP(AbstractController):
         b0 = self.model.input_gain().astype(z.dtype)
         d_hat = qddot_hat[-1] - self.model.known_functions(z)[-1] - b0 * st.u_prev
         theta = st.theta
-        u, v, rho_r, status, errors, ex = self.evaluate(t, z, theta, st.stacks, d_hat)
+        moments = self.cl_moments(st.stacks)
+        u, v, rho_r, status, errors, ex = self.evaluate(t, z, theta, moments, d_hat)
         # Laws (4.46), (4.51) with every e_i of this sample.
-        rates = self._laws(z, t, theta, errors, st.stacks, m)
-        kr = theta.robust_gains + self.dt * rates.robust_gains
+        kr = self.gain_step(theta.robust_gains, jnp.stack(errors))
         phi = self._features(z)
         if self.networks is not None:
             e_net = jnp.stack(errors[1:])
 
-            def implicit(w, f, e, stack):
+            def implicit(w, f, e, info, b):
                 # (I + dt G (H + sigma I)) w+ = w + dt G (Phi e + sum Phi_l y_l): exact for the stiff CL part (spec §6).
-                info = stack.information()
-                rhs = w + self.dt * self.adaptation_gain * (f * e + jnp.einsum("mr,m->r", stack.regressors[:, 0, :],
-                                                                                 jnp.where(stack.mask, stack.targets[:, 0], 0.0)))
-                A = jnp.eye(w.shape[0], dtype=w.dtype) + self.dt * self.adaptation_gain * (info + self.leakage * jnp.eye(w.shape[0], dtype=w.dtype))
-                return jnp.linalg.solve(A, rhs)
+                eye = jnp.eye(w.shape[0], dtype=w.dtype)
+                rhs = w + self.dt * self.adaptation_gain * (f * e + b)
+                return jnp.linalg.solve(eye + self.dt * self.adaptation_gain * (info + self.leakage * eye), rhs)
 
-            weights = jax.vmap(implicit)(theta.weights, phi, e_net, st.stacks)
+            weights = jax.vmap(implicit)(theta.weights, phi, e_net, *moments)
             targets = self.cl_targets(ex["fns"], z, t, theta, residual)
             due = jnp.abs(t / (self.dt * self.record_every) - jnp.round(t / (self.dt * self.record_every))) < 1e-6
             started = t > 2 * self.dt * self.record_every  # the KF acceleration has converged (broad prior at t0)
@@ -506,7 +543,7 @@ class BacksteppingTVRQP(AbstractController):
         else:
             weights, stacks = theta.weights, st.stacks
             targets = jnp.zeros((m - 1,), z.dtype)
-        estimates = jnp.stack([self._estimate(s, z, theta) for s in range(2, m + 1)])
+        estimates = jnp.einsum("kr,kr->k", theta.weights, phi) if self.networks is not None else jnp.zeros((m - 1,), z.dtype)
         new = BacksteppingState(theta=AdaptiveParameters(kr, weights), filter=kf, stacks=stacks, u_prev=u,
                                 errors=jnp.stack(errors), estimates=estimates, targets=targets, barrier_gain=ex["kb"],
                                 disturbance_estimate=d_hat, beta=ex["beta"])

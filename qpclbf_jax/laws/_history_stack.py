@@ -49,6 +49,10 @@ def min_eigenvalue(H: Float[Array, "r r"], sweeps: int = 8) -> Float[Array, ""]:
     if r == 2:
         a, b, c = H[0, 0], H[0, 1], H[1, 1]
         return 0.5 * (a + c) - jnp.sqrt(0.25 * (a - c) ** 2 + b**2)
+    if r > 8:
+        # The unrolled sweeps have r(r-1)/2 rotations each: for the RBF features of Chapter 4 (r = 26) that is
+        # thousands of straight-line ops per call, and XLA's compile time explodes; LAPACK is the cheaper trade there.
+        return jnp.linalg.eigvalsh(0.5 * (H + H.T))[0]
     pairs = [(p, q) for p in range(r - 1) for q in range(p + 1, r)]
 
     def sweep(_, A):
