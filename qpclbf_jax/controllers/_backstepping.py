@@ -31,7 +31,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Bool, Float, Int
+from jaxtyping import Array, Float
 
 from .._misc import as_float
 from ..estimators import KinematicKalmanFilter
@@ -39,7 +39,7 @@ from ..estimators._kalman import KalmanState
 from ..laws import HistoryStack
 from ..laws._projection import projection
 from ..plants._underactuated import AbstractUnderactuatedPlant
-from ..qp import ActiveSetQP, QPStatus, solve_qp
+from ..qp import ActiveSetQP, solve_qp
 from ..sim._signals import AbstractReference
 from ._base import AbstractController, Diagnostics
 

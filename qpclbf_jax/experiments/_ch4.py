@@ -144,7 +144,7 @@ def table_metrics(traj, bound=SAFE_BOUND):
     """Table 4.1's metrics (jittable): RMS e1, RMS u2, |z3|max (from the saved samples and the exact peak violation)."""
     n = traj.xs.shape[-1] // 2
     qn = traj.xs[:, n - 1]
-    z3_max = jnp.maximum(jnp.max(jnp.abs(qn)), bound + traj.metrics.barrier_violation)
+    z3_max = jnp.where(traj.metrics.barrier_violation > 0, bound + traj.metrics.barrier_violation, jnp.max(jnp.abs(qn)))
     return {"rms_e1": traj.metrics.rmse[0], "rms_u2": traj.metrics.rms_u[0], "z3_max": z3_max,
             "violation": jnp.maximum(z3_max - bound, 0.0), "diverged": traj.diverged}
 
@@ -396,29 +396,35 @@ def _labels(scenario):
 
 @register_claims("ch4-flexible-joint")
 def _table_claims(scenario, output):
-    prop, base = _labels(scenario)
-    p, b = output["results"][prop], output["results"][base]
-    claims = [
-        _claim("§4.7: the proposed controller tracks better than QP-CLBF/FL (RMS e1)", p["rms_e1"] < b["rms_e1"],
-               f"{p['rms_e1']:.4g} vs {b['rms_e1']:.4g} rad ({100 * (1 - p['rms_e1'] / b['rms_e1']):.0f} % better; thesis 67 %)"),
-        _claim("§4.7: the proposed controller needs less torque (RMS u2)", p["rms_u2"] < b["rms_u2"],
-               f"{p['rms_u2']:.4g} vs {b['rms_u2']:.4g} N m (thesis 93 % lower: 133 vs 2000)"),
-        _claim("§4.7: the baseline leaves the safe set |z3| <= 2π/5 while the proposed controller does not",
-               b["z3_max"] > SAFE_BOUND and p["z3_max"] <= SAFE_BOUND,
-               f"|z3|max proposed {p['z3_max']:.4f}, baseline {b['z3_max']:.4f}, bound {SAFE_BOUND:.4f} "
-               f"(thesis 1.250 / 1.780, violation 42 %; ours {100 * max(b['z3_max'] - SAFE_BOUND, 0) / SAFE_BOUND:.1f} %)"),
-        _claim("Theorem 5: h1, h2 >= -1e-6 at every sample under the TVRZCBF (with the KF disturbance estimate)",
-               p["min_h"] >= -1e-6 and p["barrier_violation"] <= 1e-6, f"min h = {p['min_h']:.3g}, peak violation {p['barrier_violation']:.3g}"),
-        _claim("Def. 16 (i): every k_ri <= k_r,max sqrt(1+nu)", p["kr_max_reached"] <= p["kr_bound"] * (1 + 1e-9),
-               f"max k_r = {p['kr_max_reached']:.4f}, bound {p['kr_bound']:.4f}"),
-        _claim("Table 4.1 magnitude: proposed RMS e1 within a factor 2 of the thesis's 0.026 rad",
-               0.013 <= p["rms_e1"] <= 0.052, f"{p['rms_e1']:.4f} rad"),
-    ]
-    if "estimate_rms_error_last_quarter" in p:
-        first, last = np.asarray(p["estimate_rms_error_first_quarter"]), np.asarray(p["estimate_rms_error_last_quarter"])
-        claims.append(_claim("Fig. 4.1: the RBF estimates identify the unknown lumps (RMS error in the last quarter < first quarter, every step)",
-                             bool(np.all(last < first)), f"first quarter {np.round(first, 3).tolist()}, last {np.round(last, 3).tolist()}, "
-                             f"lump RMS {np.round(p['lump_rms'], 3).tolist()}"))
+    base = next(v["label"] for v in scenario.variants if _kind(v) == "baseline")
+    b = output["results"][base]
+    claims = []
+    for prop in (v["label"] for v in scenario.variants if _kind(v) == "proposed"):
+        p = output["results"][prop]
+        tag = f"'{prop}'"
+        claims += [
+            _claim(f"§4.7: {tag} tracks better than QP-CLBF/FL (RMS e1)", p["rms_e1"] < b["rms_e1"],
+                   f"{p['rms_e1']:.4g} vs {b['rms_e1']:.4g} rad ({100 * (1 - p['rms_e1'] / b['rms_e1']):.0f} % better; thesis 67 %)"),
+            _claim(f"§4.7: {tag} needs less torque than QP-CLBF/FL (RMS u2)", p["rms_u2"] < b["rms_u2"],
+                   f"{p['rms_u2']:.4g} vs {b['rms_u2']:.4g} N m (thesis 93 % lower: 133 vs 2000)"),
+            _claim(f"§4.7: the baseline leaves the safe set |z3| <= 2π/5 while {tag} does not",
+                   b["z3_max"] > SAFE_BOUND and p["z3_max"] <= SAFE_BOUND,
+                   f"|z3|max {p['z3_max']:.4f} vs baseline {b['z3_max']:.4f}, bound {SAFE_BOUND:.4f} (thesis 1.250 / 1.780, "
+                   f"baseline violation 42 %; ours {100 * max(b['z3_max'] - SAFE_BOUND, 0) / SAFE_BOUND:.1f} %)"),
+            _claim(f"Theorem 5: h1, h2 >= -1e-6 at every sample under the TVRZCBF, {tag}",
+                   p["min_h"] >= -1e-6 and p["barrier_violation"] <= 1e-6, f"min h = {p['min_h']:.3g}, peak violation {p['barrier_violation']:.3g}"),
+            _claim(f"Def. 16 (i): every k_ri <= k_r,max sqrt(1+nu), {tag}", p["kr_max_reached"] <= p["kr_bound"] * (1 + 1e-9),
+                   f"max k_r = {p['kr_max_reached']:.4f}, bound {p['kr_bound']:.4f}"),
+            _claim(f"Table 4.1 magnitude: {tag} RMS e1 within a factor 2 of the thesis's 0.026 rad", 0.013 <= p["rms_e1"] <= 0.052,
+                   f"{p['rms_e1']:.4f} rad"),
+            _claim(f"spec §3.3: the exact last step stays regular, b_eff = b0 (1 - beta) never changes sign, {tag}",
+                   p["beta_range"][1] < 1.0 or p["beta_range"][0] > 1.0, f"beta in [{p['beta_range'][0]:.3g}, {p['beta_range'][1]:.3g}]"),
+        ]
+        if "estimate_rms_error_last_quarter" in p:
+            first, last = np.asarray(p["estimate_rms_error_first_quarter"]), np.asarray(p["estimate_rms_error_last_quarter"])
+            claims.append(_claim(f"Fig. 4.1: {tag}'s RBF estimates identify the unknown lumps (RMS error, last quarter < first, every step)",
+                                 bool(np.all(last < first)), f"first quarter {np.round(first, 3).tolist()}, last {np.round(last, 3).tolist()}, "
+                                 f"lump RMS {np.round(p['lump_rms'], 3).tolist()}"))
     return claims
 
 
