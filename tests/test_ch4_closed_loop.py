@@ -67,6 +67,7 @@ def test_flexible_joint_exponential_decay_safety_and_gain_bound():
     assert float(np.max(np.abs(np.asarray(disturbed.discrete_states.errors)[ts > 1.0, 0]))) < 0.3
 
 
+@pytest.mark.slow  # the 5-deep nested JVPs take minutes to compile on a 2-core CPU
 def test_three_dof_chain_closes_the_loop():
     """n = 3 (6-step backstepping, 5-deep nested JVPs): bounded with a model error, exponential decay with the exact model."""
     plant = DoubleFlexibleJoint()
