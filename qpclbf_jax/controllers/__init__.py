@@ -15,3 +15,13 @@ from ._qp_arclbf import QPARCLBF as QPARCLBF
 from ._qp_arclf import QPARCLF as QPARCLF, cl_lyapunov as cl_lyapunov
 from ._qp_irclf import QPIRCLF as QPIRCLF, ActiveSpaceState as ActiveSpaceState, error_state_clf as error_state_clf
 from ._qp_rclf_ch3 import QPRCLF as QPRCLF, AdaptiveQPRCLF as AdaptiveQPRCLF
+from ._backstepping import (
+    BacksteppingTVRQP as BacksteppingTVRQP,
+    RBFNetworks as RBFNetworks,
+    StrictFeedbackModel as StrictFeedbackModel,
+    kernel_barrier_gain as kernel_barrier_gain,
+    random_networks as random_networks,
+    to_x as to_x,
+    to_z as to_z,
+)
+from ._qp_clbf_fl import QPCLBFFL as QPCLBFFL, linearising_coordinates as linearising_coordinates

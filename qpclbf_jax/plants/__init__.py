@@ -7,3 +7,8 @@ from ._foot_leg import FootLeg as FootLeg
 from ._crane import OverheadCrane as OverheadCrane
 from ._mass_damper import AbstractIsolatedPlant as AbstractIsolatedPlant, MassDamper as MassDamper
 from ._underwater_vehicle import UnderwaterVehicle as UnderwaterVehicle
+from ._flexible_joint import (
+    AbstractSeriesElasticChain as AbstractSeriesElasticChain,
+    DoubleFlexibleJoint as DoubleFlexibleJoint,
+    FlexibleJoint as FlexibleJoint,
+)
