@@ -146,7 +146,8 @@ def table_metrics(traj, bound=SAFE_BOUND):
     qn = traj.xs[:, n - 1]
     z3_max = jnp.where(traj.metrics.barrier_violation > 0, bound + traj.metrics.barrier_violation, jnp.max(jnp.abs(qn)))
     return {"rms_e1": traj.metrics.rmse[0], "rms_u2": traj.metrics.rms_u[0], "z3_max": z3_max,
-            "violation": jnp.maximum(z3_max - bound, 0.0), "diverged": traj.diverged}
+            "violation": jnp.maximum(z3_max - bound, 0.0), "diverged": traj.diverged, "peak_u": traj.metrics.peak_u[0],
+            "rmse_rate": traj.metrics.rmse_rate[0], "relaxed_fraction": traj.metrics.relaxed_fraction}
 
 
 def true_lumps(controller: BacksteppingTVRQP, plant, disturbance, traj):
@@ -277,7 +278,7 @@ def run_table(scenario, out_dir: Path, progress):
         traj = simulate(plant, controller, x0, disturbance=disturbance, **kwargs)
         jax.block_until_ready(traj)
         timings[variant["label"]] = {"seconds_including_compile": time.perf_counter() - start}
-        table = {k: float(v) for k, v in table_metrics(traj).items()}
+        table = {k: float(v) for k, v in table_metrics(traj).items() if k in ("rms_e1", "rms_u2", "z3_max", "violation")}
         h = np.asarray(traj.diagnostics.barrier)
         res = {**_to_numpy(traj.metrics), **table, "min_h": float(h.min()) if h.size else float("nan"),
                "relaxed_samples": int(np.sum(np.asarray(traj.diagnostics.qp_status) != 0)), "type": variant["type"]}
@@ -367,7 +368,6 @@ def run_sweep(scenario, out_dir: Path, progress):
         steps = size * round(sim["t_final"] / sim["dt"])
         timings[variant["label"]] = {"seconds_including_compile": elapsed, "sim_steps_per_second": steps / elapsed}
         out["rmse"], out["rms_u"], out["barrier_violation"] = out["rms_e1"], out["rms_u2"], out["violation"]
-        out["peak_u"], out["rmse_rate"], out["relaxed_fraction"] = (np.full_like(out["rms_e1"], np.nan),) * 3
         results[variant["label"]] = out
         progress(f"  {elapsed:.1f} s; {int(np.sum(out['violation'] > 1e-6))} of {size} members leave the safe set")
     fig, axs = plt.subplots(2, len(results), figsize=(5 * len(results), 8), squeeze=False)
