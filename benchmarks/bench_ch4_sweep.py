@@ -34,16 +34,38 @@ def make_sweep(controller, plant, t_final, dt):
 
     def member(delta, scale):
         ctrl = eqx.tree_at(lambda c: c.model.plant, controller, nominal0.scaled(1.0 / (1.0 + delta)))
-        tr = simulate(plant, ctrl, jnp.array([0.2, 0.2, 0.0, 0.0]), t_final=t_final, dt=dt,
-                      disturbance=ScaledDisturbance(dist, scale), save_every=round(t_final / dt))
+        tr = simulate(
+            plant,
+            ctrl,
+            jnp.array([0.2, 0.2, 0.0, 0.0]),
+            t_final=t_final,
+            dt=dt,
+            disturbance=ScaledDisturbance(dist, scale),
+            save_every=round(t_final / dt),
+        )
         return table_metrics(tr)
 
     return jax.jit(jax.vmap(member))
 
 
 # --------------------------------------------------------------------------------------------- NumPy reference (baseline)
-def numpy_baseline(delta, scale, t_final, dt, P_eps, decay, I=1.0, J=1.0, mgl=9.81, K=15.0, bound=2 * np.pi / 5,
-                   a_hd=20.0, a_h=100.0, u_max=1000.0, w=(1e4, 1e4, 1.0)):
+def numpy_baseline(
+    delta,
+    scale,
+    t_final,
+    dt,
+    P_eps,
+    decay,
+    I=1.0,
+    J=1.0,
+    mgl=9.81,
+    K=15.0,
+    bound=2 * np.pi / 5,
+    a_hd=20.0,
+    a_h=100.0,
+    u_max=1000.0,
+    w=(1e4, 1e4, 1.0),
+):
     """Per-step NumPy loop of QP-CLBF/FL (spec §12 closed forms, 3-variable QP by active-set enumeration, RK4, ZOH)."""
     In, Jn, mn, Kn = (v / (1 + delta) for v in (I, J, mgl, K))
     F = np.diag(np.ones(3), 1)
@@ -81,8 +103,9 @@ def numpy_baseline(delta, scale, t_final, dt, P_eps, decay, I=1.0, J=1.0, mgl=9.
         t = k * dt
         q1, q2, q1d, q2d = x
         y = np.array([q1, q1d, -mn / In * np.sin(q1) - Kn / In * (q1 - q2), -mn / In * np.cos(q1) * q1d - Kn / In * (q1d - q2d)])
-        a = (mn / In * np.sin(q1) * (q1d**2 + mn / In * np.cos(q1) + Kn / In)
-             + Kn / In * (q1 - q2) * (Kn / In + Kn / Jn + mn / In * np.cos(q1)))
+        a = mn / In * np.sin(q1) * (q1d**2 + mn / In * np.cos(q1) + Kn / In) + Kn / In * (q1 - q2) * (
+            Kn / In + Kn / Jn + mn / In * np.cos(q1)
+        )
         b = Kn / (In * Jn)
         yd = np.array([(np.pi / 4) * 2.0**j * np.sin(2 * t + j * np.pi / 2) for j in range(5)])
         eps = y - yd[:4]
@@ -93,7 +116,9 @@ def numpy_baseline(delta, scale, t_final, dt, P_eps, decay, I=1.0, J=1.0, mgl=9.
         coef = 1 / (Jn * b)
         h1, h2 = q2 + bound, bound - q2
         A = np.array([[-1, 0, LGV], [0, 0, coef], [0, 0, -coef], [0, -1, 1 / b], [0, -1, -1 / b]])
-        bb = np.array([-LFV - decay * V, -acc0 - a_hd * q2d + a_h * h2, acc0 + a_hd * q2d + a_h * h1, u_max - offset, u_max + offset])
+        bb = np.array(
+            [-LFV - decay * V, -acc0 - a_hd * q2d + a_h * h2, acc0 + a_hd * q2d + a_h * h1, u_max - offset, u_max + offset]
+        )
         mu = qp(A, bb)[2]
         u = mu / b + offset
         sum_e2 += eps[0] ** 2
@@ -131,32 +156,55 @@ def main():
         t0 = time.perf_counter()
         out = jax.block_until_ready(compiled(de, ds))
         run_s = time.perf_counter() - t0
-        rows[variant["label"]] = {"members": int(de.size), "compile_s": compile_s, "run_s": run_s,
-                                  "sim_steps_per_s": de.size * steps / run_s,
-                                  "median_rms_e1": float(np.median(out["rms_e1"])),
-                                  "safe_members": int(np.sum(np.asarray(out["violation"]) <= 1e-6))}
-        print(f"{variant['label']:>28}: {de.size} members x {steps} steps: compile {compile_s:6.1f} s, run {run_s:7.2f} s, "
-              f"{de.size * steps / run_s:12,.0f} steps/s")
+        rows[variant["label"]] = {
+            "members": int(de.size),
+            "compile_s": compile_s,
+            "run_s": run_s,
+            "sim_steps_per_s": de.size * steps / run_s,
+            "median_rms_e1": float(np.median(out["rms_e1"])),
+            "safe_members": int(np.sum(np.asarray(out["violation"]) <= 1e-6)),
+        }
+        print(
+            f"{variant['label']:>28}: {de.size} members x {steps} steps: compile {compile_s:6.1f} s, run {run_s:7.2f} s, "
+            f"{de.size * steps / run_s:12,.0f} steps/s"
+        )
         if variant["type"] == "qp_clbf_fl":
             # NumPy per-step loop of the same controller, in this run: a subset of members over a shorter horizon.
             np_members = [(0.4, 1.0), (0.0, 0.0), (0.9, 2.25)][: args.numpy_members]
             t0 = time.perf_counter()
             for delta, scale in np_members:
-                numpy_baseline(delta, scale, args.numpy_t_final, args.dt, np.asarray(ctrl.clf.P_gamma), float(ctrl.clf.decay_rate))
+                numpy_baseline(
+                    delta, scale, args.numpy_t_final, args.dt, np.asarray(ctrl.clf.P_gamma), float(ctrl.clf.decay_rate)
+                )
             np_s = time.perf_counter() - t0
             np_steps = len(np_members) * round(args.numpy_t_final / args.dt)
             np_rate = np_steps / np_s
-            rows[variant["label"]].update(numpy_steps_measured=np_steps, numpy_seconds=np_s, numpy_steps_per_s=np_rate,
-                                          numpy_extrapolated_s=de.size * steps / np_rate,
-                                          ratio_vs_numpy=(de.size * steps / np_rate) / run_s,
-                                          ratio_vs_numpy_including_compile=(de.size * steps / np_rate) / (run_s + compile_s))
-            print(f"{'NumPy per-step loop':>28}: {np_rate:,.0f} steps/s -> extrapolated {de.size * steps / np_rate:,.0f} s; "
-                  f"ratio {rows[variant['label']]['ratio_vs_numpy']:.0f}x (run), "
-                  f"{rows[variant['label']]['ratio_vs_numpy_including_compile']:.0f}x (with compile)")
-    info = {"device": str(jax.devices()[0]), "cpu_count": __import__("os").cpu_count(), "dtype": "float64", "jax": jax.__version__,
-            "python": platform.python_version(), "t_final": t_final, "dt": args.dt, "grid": grid,
-            "note": "disturbance without the noise term (the NumPy loop cannot reproduce JAX's PRNG); machine shared with 2 other jobs",
-            "rows": rows}
+            rows[variant["label"]].update(
+                numpy_steps_measured=np_steps,
+                numpy_seconds=np_s,
+                numpy_steps_per_s=np_rate,
+                numpy_extrapolated_s=de.size * steps / np_rate,
+                ratio_vs_numpy=(de.size * steps / np_rate) / run_s,
+                ratio_vs_numpy_including_compile=(de.size * steps / np_rate) / (run_s + compile_s),
+            )
+            print(
+                f"{'NumPy per-step loop':>28}: {np_rate:,.0f} steps/s -> extrapolated {de.size * steps / np_rate:,.0f} s; "
+                f"ratio {rows[variant['label']]['ratio_vs_numpy']:.0f}x (run), "
+                f"{rows[variant['label']]['ratio_vs_numpy_including_compile']:.0f}x (with compile)"
+            )
+    info = {
+        "device": str(jax.devices()[0]),
+        "cpu_count": __import__("os").cpu_count(),
+        "dtype": "float64",
+        "jax": jax.__version__,
+        "python": platform.python_version(),
+        "t_final": t_final,
+        "dt": args.dt,
+        "grid": grid,
+        "note": "disturbance without the noise term (the NumPy loop cannot reproduce JAX's PRNG); "
+        "machine shared with 2 other jobs",
+        "rows": rows,
+    }
     print(json.dumps({k: v for k, v in info.items() if k != "rows"}))
     if args.out:
         with open(args.out, "w") as f:

@@ -19,16 +19,25 @@ from qpclbf_jax.sim import SinusoidDisturbance, SinusoidReference, simulate
 
 def _controller(plant, gains, networks=None, **kw):
     m = 2 * plant.num_dof
-    return BacksteppingTVRQP(reference=SinusoidReference(jnp.pi / 4, 2.0), model=StrictFeedbackModel(plant), networks=networks,
-                             estimator=KinematicKalmanFilter(1e-3, 100.0, 1e-4, 1e-3, lag=1), gains=jnp.full(m - 1, gains),
-                             clf_rate=2 * gains, widths=jnp.ones(m), gain_rates=jnp.full(m, 5.0), gain_leakage=jnp.full(m, 0.01),
-                             **kw)
+    return BacksteppingTVRQP(
+        reference=SinusoidReference(jnp.pi / 4, 2.0),
+        model=StrictFeedbackModel(plant),
+        networks=networks,
+        estimator=KinematicKalmanFilter(1e-3, 100.0, 1e-4, 1e-3, lag=1),
+        gains=jnp.full(m - 1, gains),
+        clf_rate=2 * gains,
+        widths=jnp.ones(m),
+        gain_rates=jnp.full(m, 5.0),
+        gain_leakage=jnp.full(m, 0.01),
+        **kw,
+    )
 
 
 def _disturbance(scale):
     # d1 = 3 + 3 sin 8t, d2 = 3 + 5 sin 5t (§4.7), times `scale` (0: the disturbance-free run, same compiled loop).
-    return ScaledDisturbance(SinusoidDisturbance(jnp.array([3.0, 5.0]), jnp.array([8.0, 5.0]), offset=jnp.array([3.0, 3.0])),
-                             jnp.asarray(scale))
+    return ScaledDisturbance(
+        SinusoidDisturbance(jnp.array([3.0, 5.0]), jnp.array([8.0, 5.0]), offset=jnp.array([3.0, 3.0])), jnp.asarray(scale)
+    )
 
 
 def _decays_exponentially(ts, errors, t_a, t_b, factor):

@@ -1,4 +1,5 @@
-"""Chapter 4: plant, strict-feedback form, last-step coefficient, baseline coordinates, laws and validation (fast, no closed loop)."""
+"""Chapter 4: plant, strict-feedback form, last-step coefficient, baseline coordinates, laws and validation (fast, no closed
+loop)."""
 
 import jax
 import jax.numpy as jnp
@@ -19,9 +20,18 @@ from qpclbf_jax.sim import SinusoidReference
 def _controller(plant, gains=20.0, networks=None, num_gains=None, **kw):
     m = 2 * plant.num_dof
     num_gains = m - 1 if num_gains is None else num_gains
-    return BacksteppingTVRQP(reference=SinusoidReference(jnp.pi / 4, 2.0), model=StrictFeedbackModel(plant), networks=networks,
-                             estimator=KinematicKalmanFilter(1e-3, 100.0, 1e-4, 1e-3, lag=1), gains=jnp.full(num_gains, gains),
-                             clf_rate=2 * gains, widths=jnp.ones(m), gain_rates=jnp.full(m, 5.0), gain_leakage=jnp.full(m, 0.01), **kw)
+    return BacksteppingTVRQP(
+        reference=SinusoidReference(jnp.pi / 4, 2.0),
+        model=StrictFeedbackModel(plant),
+        networks=networks,
+        estimator=KinematicKalmanFilter(1e-3, 100.0, 1e-4, 1e-3, lag=1),
+        gains=jnp.full(num_gains, gains),
+        clf_rate=2 * gains,
+        widths=jnp.ones(m),
+        gain_rates=jnp.full(m, 5.0),
+        gain_leakage=jnp.full(m, 0.01),
+        **kw,
+    )
 
 
 def test_flexible_joint_matches_4_117_and_euler_lagrange():
@@ -90,8 +100,9 @@ def test_linearising_coordinates_match_spong_closed_form():
     q1, q1d, q2, q2d = z
     np.testing.assert_allclose(y[2], -mgl / I * jnp.sin(q1) - K / I * (q1 - q2), rtol=1e-12)
     np.testing.assert_allclose(y[3], -mgl / I * jnp.cos(q1) * q1d - K / I * (q1d - q2d), rtol=1e-12)
-    a_ref = (mgl / I * jnp.sin(q1) * (q1d**2 + mgl / I * jnp.cos(q1) + K / I)
-             + K / I * (q1 - q2) * (K / I + K / J + mgl / I * jnp.cos(q1)))
+    a_ref = mgl / I * jnp.sin(q1) * (q1d**2 + mgl / I * jnp.cos(q1) + K / I) + K / I * (q1 - q2) * (
+        K / I + K / J + mgl / I * jnp.cos(q1)
+    )
     np.testing.assert_allclose(a, a_ref, rtol=1e-10)
     np.testing.assert_allclose(b, K / (I * J), rtol=1e-12)
 

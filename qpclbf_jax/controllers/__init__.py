@@ -1,5 +1,14 @@
 """Controllers: each one pure, with gains as traced leaves (vmappable, differentiable)."""
 
+from ._backstepping import (
+    BacksteppingTVRQP as BacksteppingTVRQP,
+    RBFNetworks as RBFNetworks,
+    StrictFeedbackModel as StrictFeedbackModel,
+    kernel_barrier_gain as kernel_barrier_gain,
+    random_networks as random_networks,
+    to_x as to_x,
+    to_z as to_z,
+)
 from ._base import AbstractController as AbstractController, Diagnostics as Diagnostics
 from ._baselines_ch2 import QPCLBF as QPCLBF, QPCLF as QPCLF
 from ._cl_qp_clbf_ch5 import CLDiscreteState as CLDiscreteState, SmootherCLQPCLBF as SmootherCLQPCLBF
@@ -13,15 +22,6 @@ from ._fcl_qp_clbf import (
 )
 from ._qp_arclbf import QPARCLBF as QPARCLBF
 from ._qp_arclf import QPARCLF as QPARCLF, cl_lyapunov as cl_lyapunov
+from ._qp_clbf_fl import QPCLBFFL as QPCLBFFL, linearising_coordinates as linearising_coordinates
 from ._qp_irclf import QPIRCLF as QPIRCLF, ActiveSpaceState as ActiveSpaceState, error_state_clf as error_state_clf
 from ._qp_rclf_ch3 import QPRCLF as QPRCLF, AdaptiveQPRCLF as AdaptiveQPRCLF
-from ._backstepping import (
-    BacksteppingTVRQP as BacksteppingTVRQP,
-    RBFNetworks as RBFNetworks,
-    StrictFeedbackModel as StrictFeedbackModel,
-    kernel_barrier_gain as kernel_barrier_gain,
-    random_networks as random_networks,
-    to_x as to_x,
-    to_z as to_z,
-)
-from ._qp_clbf_fl import QPCLBFFL as QPCLBFFL, linearising_coordinates as linearising_coordinates

@@ -3,7 +3,8 @@ r"""Chapter 4: 2n-step RBF-network backstepping with a TVRCLF and a TVRZCBF in o
 For an $n$-DoF, one-DoA plant with a diagonal inertia matrix (class (4.1)), the strict-feedback form (4.2)–(4.4) is
 built from the nominal model (`StrictFeedbackModel`), and the virtual inputs are generated for any $n$ (spec §3):
 
-$$z^d_{s+1} = \dot z^d_{s,k} - [s\ \text{even}]\,f_{k,s/2}(z) - \hat f_s(z) - k_se_s - k_{rs}\tanh(e_s/a_s),\qquad s = 1,\dots,2n-1,$$
+$$z^d_{s+1} = \dot z^d_{s,k} - [s\ \text{even}]\,f_{k,s/2}(z) - \hat f_s(z) - k_se_s - k_{rs}\tanh(e_s/a_s),\qquad s =
+1,\dots,2n-1,$$
 
 with $e_s = z_s - z^d_s$, $z^d_1 = z^d_1(t)$, $\hat f_1 \equiv 0$. This single line is (4.11), (4.15), (4.20), (4.25) and (4.29).
 The network $\hat f_s$ of step $s \ge 2$ approximates the thesis's $f_{un,1}$ ($s = 2$), $f_{un,n+s-2}$ ($3 \le s \le 2n-2$),
@@ -11,14 +12,17 @@ $f_{un,3n-3}$ ($s = 2n-1$) and $f_{un,3n-2}$ ($s = 2n$): one network per step.
 
 **Known and unknown parts** (spec §3.2, normative): every $z^d_s$ is a known function of $(z, t, \theta)$ and
 
-$$\dot z^d_{s,k} = \frac{\partial z^d_s}{\partial t} + \frac{\partial z^d_s}{\partial z}f_{nom}(z, u) + \frac{\partial z^d_s}{\partial\theta}\Lambda(z,t,\theta),$$
+$$\dot z^d_{s,k} = \frac{\partial z^d_s}{\partial t} + \frac{\partial z^d_s}{\partial z}f_{nom}(z, u) + \frac{\partial
+z^d_s}{\partial\theta}\Lambda(z,t,\theta),$$
 
 computed *exactly* by one `jax.jvp` of the (nested) function $z^d_s$; the nesting is the recursion itself. The
 unknown part $\dot z^d_{s,u} = \sum_j \partial z^d_s/\partial z_{2j}\,(f_{un,j} + d_{mj})$ is another JVP, with the
 acceleration residual $r_j = \ddot q_j - \ddot q_{nom,j}$ as tangent; it gives the CL targets of (4.53).
 
-**Last step** (spec §3.3): $z^d_{2n}$ depends on $z_{2n}$ through the $-z_{2i+1}$ term of $f_{k,i}$, so $\dot z^d_{2n,k} = A_0 + \beta b_0u_n$
-and (4.34) is solved exactly, $u_n = (c_0 + v_{opt})/b_{eff}$, $b_{eff} = b_0(1-\beta)$; `last_step="literal"` evaluates (4.34) at $u_n = 0$.
+**Last step** (spec §3.3): $z^d_{2n}$ depends on $z_{2n}$ through the $-z_{2i+1}$ term of $f_{k,i}$, so $\dot z^d_{2n,k} = A_0 +
+\beta b_0u_n$
+and (4.34) is solved exactly, $u_n = (c_0 + v_{opt})/b_{eff}$, $b_{eff} = b_0(1-\beta)$; `last_step="literal"` evaluates (4.34) at
+$u_n = 0$.
 
 **QP** (4.66) in $U = (\rho_r, \rho_c, v_{opt})$ on the shared core (`solve_qp`, `ActiveSetQP`): the TVRCLF row (4.42),
 the two TVRZCBF rows (4.62)–(4.63) with the Kalman-filter disturbance estimate (4.61), and the relaxed torque bounds.
@@ -68,7 +72,9 @@ def _check_diagonal_inertia(owner, model):
     for q in (np.zeros(n), np.linspace(-0.7, 0.9, n)):
         M = np.asarray(model.mass_matrix(jnp.asarray(q)))
         if np.max(np.abs(M - np.diag(np.diagonal(M)))) > 1e-12 * np.max(np.abs(M)):
-            raise ValueError(f"{owner}.model must have a diagonal inertia matrix (class (4.1)); M(q) at q = {q.tolist()} is {M.tolist()}.")
+            raise ValueError(
+                f"{owner}.model must have a diagonal inertia matrix (class (4.1)); M(q) at q = {q.tolist()} is {M.tolist()}."
+            )
 
 
 class StrictFeedbackModel(eqx.Module):
@@ -139,7 +145,7 @@ class RBFNetworks(eqx.Module):
         return self.centres.shape[1] + 1
 
     def input_mask(self) -> Float[Array, "k d"]:
-        """1 where network $s$ reads the state entry, 0 for $z_{2n}$ at steps $s \\le 2n-2$ (R1)."""
+        r"""1 where network $s$ reads the state entry, 0 for $z_{2n}$ at steps $s \le 2n-2$ (R1)."""
         k, _, d = self.centres.shape
         mask = np.ones((k, d))
         mask[: max(k - 2, 0), d - 1] = 0.0
@@ -175,19 +181,19 @@ class AdaptiveParameters(eqx.Module):
 
 
 class BacksteppingState(eqx.Module):
-    """Discrete state of the proposed controller (all of it changes at the samples).
+    r"""Discrete state of the proposed controller (all of it changes at the samples).
 
     Attributes:
         theta: The adaptive parameters at this sample.
-        filter: Kalman filter (4.61) on every coordinate ($\\hat{\\ddot q}$).
+        filter: Kalman filter (4.61) on every coordinate ($\hat{\ddot q}$).
         stacks: One `HistoryStack` per network (leading axis $2n-1$).
         u_prev: The torque applied on the previous interval.
         errors: $e_1..e_{2n}$ at this sample.
-        estimates: $\\hat f_s(z)$ at this sample, $s = 2..2n$.
-        targets: The CL targets $\\hat{\\dot e}_s + \\nu_s$ of this sample (from the KF residual), $s = 2..2n$.
+        estimates: $\hat f_s(z)$ at this sample, $s = 2..2n$.
+        targets: The CL targets $\hat{\dot e}_s + \nu_s$ of this sample (from the KF residual), $s = 2..2n$.
         barrier_gain: $K_b(h_1), K_b(h_2)$ (4.63).
-        disturbance_estimate: $\\hat D$ (4.61).
-        beta: $\\partial z^d_{2n}/\\partial z_{2n}$ (spec §3.3).
+        disturbance_estimate: $\hat D$ (4.61).
+        beta: $\partial z^d_{2n}/\partial z_{2n}$ (spec §3.3).
     """
 
     theta: AdaptiveParameters
@@ -284,14 +290,38 @@ class BacksteppingTVRQP(AbstractController):
             if jnp.shape(getattr(self, name)) != shape:
                 raise ValueError(f"{owner}.{name} must have shape {shape} for n = {n}, got {jnp.shape(getattr(self, name))}.")
         if self.networks is not None and self.networks.centres.shape[0::2] != (2 * n - 1, 2 * n):
-            raise ValueError(f"{owner}.networks.centres must have shape ({2 * n - 1}, n_f, {2 * n}), got {self.networks.centres.shape}.")
+            raise ValueError(
+                f"{owner}.networks.centres must have shape ({2 * n - 1}, n_f, {2 * n}), got {self.networks.centres.shape}."
+            )
         if self.last_step not in ("exact", "literal"):
             raise ValueError(f"{owner}.last_step must be 'exact' or 'literal', got {self.last_step!r}.")
-        if not isinstance(self.capacity, int) or self.capacity < 1 or not isinstance(self.record_every, int) or self.record_every < 1:
-            raise ValueError(f"{owner}.capacity and record_every must be ints >= 1, got {self.capacity!r}, {self.record_every!r}.")
+        if (
+            not isinstance(self.capacity, int)
+            or self.capacity < 1
+            or not isinstance(self.record_every, int)
+            or self.record_every < 1
+        ):
+            raise ValueError(
+                f"{owner}.capacity and record_every must be ints >= 1, got {self.capacity!r}, {self.record_every!r}."
+            )
         try:
-            positive = ("gains", "clf_rate", "widths", "gain_rates", "gain_bound", "gain_tolerance", "adaptation_gain",
-                        "alpha_hdot", "alpha_h", "Kb0", "rho", "clf_slack_weight", "torque_slack_weight", "u_max", "dt")
+            positive = (
+                "gains",
+                "clf_rate",
+                "widths",
+                "gain_rates",
+                "gain_bound",
+                "gain_tolerance",
+                "adaptation_gain",
+                "alpha_hdot",
+                "alpha_h",
+                "Kb0",
+                "rho",
+                "clf_slack_weight",
+                "torque_slack_weight",
+                "u_max",
+                "dt",
+            )
             for name in positive:
                 if not bool(jnp.all(getattr(self, name) > 0)):
                     raise ValueError(f"{owner}.{name} must be > 0, got {getattr(self, name)}.")
@@ -299,13 +329,20 @@ class BacksteppingTVRQP(AbstractController):
                 if not bool(jnp.all(getattr(self, name) >= 0)):
                     raise ValueError(f"{owner}.{name} must be >= 0, got {getattr(self, name)}.")
             if not float(self.gain_init) <= float(self.gain_bound):
-                raise ValueError(f"{owner}.gain_init must be <= gain_bound = {float(self.gain_bound)} (4.7), got {float(self.gain_init)}.")
+                raise ValueError(
+                    f"{owner}.gain_init must be <= gain_bound = {float(self.gain_bound)} (4.7), got {float(self.gain_init)}."
+                )
             if not float(self.barrier_upper) > float(self.barrier_lower):
-                raise ValueError(f"{owner}.barrier_upper must be > barrier_lower = {float(self.barrier_lower)}, got {float(self.barrier_upper)}.")
+                raise ValueError(
+                    f"{owner}.barrier_upper must be > barrier_lower = {float(self.barrier_lower)}, "
+                    f"got {float(self.barrier_upper)}."
+                )
             # Real negative roots of s^2 + alpha_hdot s + alpha_h (spec §8 [P]: forward invariance).
             if float(self.alpha_hdot) ** 2 < 4 * float(self.alpha_h):
-                raise ValueError(f"{owner}.alpha_hdot^2 must be >= 4 alpha_h (real CBF roots, spec §8), got "
-                                 f"{float(self.alpha_hdot)}^2 < 4 * {float(self.alpha_h)}.")
+                raise ValueError(
+                    f"{owner}.alpha_hdot^2 must be >= 4 alpha_h (real CBF roots, spec §8), got "
+                    f"{float(self.alpha_hdot)}^2 < 4 * {float(self.alpha_h)}."
+                )
         except TypeError:  # traced gains (vmap/grad): checked where they are concrete
             pass
 
@@ -380,6 +417,7 @@ class BacksteppingTVRQP(AbstractController):
         def errors_upto(k):
             def errors(z, t, th):
                 return [z[j] - fns[j](z, t, th) for j in range(k)]
+
             return errors
 
         for s in range(1, count):
@@ -389,8 +427,13 @@ class BacksteppingTVRQP(AbstractController):
                 e_s = z[s - 1] - prev(z, t, th)
                 known_rate = self.known_rate(prev, z, t, th, moments, s - 1, jnp.zeros((), z.dtype))
                 fk = self.model.known_functions(z)[s // 2 - 1] if s % 2 == 0 else 0.0
-                return (known_rate - fk - self._estimate(s, z, th) - self.gains[s - 1] * e_s
-                        - th.robust_gains[s - 1] * jnp.tanh(e_s / self.widths[s - 1]))
+                return (
+                    known_rate
+                    - fk
+                    - self._estimate(s, z, th)
+                    - self.gains[s - 1] * e_s
+                    - th.robust_gains[s - 1] * jnp.tanh(e_s / self.widths[s - 1])
+                )
 
             fns.append(zd_next)
         return fns, errors_upto
@@ -409,13 +452,19 @@ class BacksteppingTVRQP(AbstractController):
         return jax.jvp(zd, (z, t, theta), tangent)[1]
 
     def unknown_rates(self, fns, z, t, theta, residual):
-        r"""$\dot z^d_{s,u} = \sum_j \partial z^d_s/\partial z_{2j}\,r_j$ for $s = 1..2n$ (spec §3.2), with $r$ the acceleration residual."""
+        r"""$\dot z^d_{s,u} = \sum_j \partial z^d_s/\partial z_{2j}\,r_j$ for $s = 1..2n$ (spec §3.2).
+
+        $r$ is the acceleration residual $\ddot q - \ddot q_{nom}$ ($= f_{un} + d_m$).
+        """
         tangent_z = jnp.stack([jnp.zeros_like(residual), residual], axis=-1).reshape(z.shape)
         zero_theta = jax.tree_util.tree_map(jnp.zeros_like, theta)
         return jnp.stack([jax.jvp(f, (z, t, theta), (tangent_z, jnp.zeros_like(t), zero_theta))[1] for f in fns])
 
     def cl_targets(self, fns, z, t, theta, residual):
-        r"""Targets of (4.53) for the networks $s = 2..2n$: $[s$ even$]\,r_{s/2} - \dot z^d_{s,u}$ (spec §6, with the residual $r$)."""
+        r"""Targets of (4.53) for the networks $s = 2..2n$.
+
+        $[s$ even$]\,r_{s/2} - \dot z^d_{s,u}$ (spec §6), with $r$ the acceleration residual.
+        """
         m = 2 * self.num_dof
         zd_u = self.unknown_rates(fns, z, t, theta, residual)
         own = jnp.stack([residual[s // 2 - 1] if s % 2 == 0 else jnp.zeros((), z.dtype) for s in range(2, m + 1)])
@@ -444,7 +493,7 @@ class BacksteppingTVRQP(AbstractController):
 
     # ------------------------------------------------------------------ one sample
     def init(self, t0, x0):
-        """$k_{ri}(0)$, $\\hat P_f(0) = 0$, empty stacks, KF at the first measurement."""
+        r"""$k_{ri}(0)$, $\hat P_f(0) = 0$, empty stacks, KF at the first measurement."""
         n = self.num_dof
         m, dtype = 2 * n, x0.dtype
         theta = AdaptiveParameters(jnp.full((m,), self.gain_init, dtype), jnp.zeros((m - 1, self._num_features()), dtype))
@@ -452,14 +501,22 @@ class BacksteppingTVRQP(AbstractController):
         stacks = jax.tree_util.tree_map(lambda a: jnp.stack([a] * (m - 1)), one)
         q, qdot = x0[:n], x0[n:]
         zero = jnp.zeros((), dtype)
-        return (), BacksteppingState(theta=theta, filter=self.estimator.init(q, qdot), stacks=stacks, u_prev=zero,
-                                     errors=jnp.zeros((m,), dtype), estimates=jnp.zeros((m - 1,), dtype),
-                                     targets=jnp.zeros((m - 1,), dtype), barrier_gain=jnp.zeros((2,), dtype),
-                                     disturbance_estimate=zero, beta=zero)
+        return (), BacksteppingState(
+            theta=theta,
+            filter=self.estimator.init(q, qdot),
+            stacks=stacks,
+            u_prev=zero,
+            errors=jnp.zeros((m,), dtype),
+            estimates=jnp.zeros((m - 1,), dtype),
+            targets=jnp.zeros((m - 1,), dtype),
+            barrier_gain=jnp.zeros((2,), dtype),
+            disturbance_estimate=zero,
+            beta=zero,
+        )
 
     def evaluate(self, t, z, theta, moments, disturbance_estimate):
         r"""Steps 3–5 of spec §10 at a sample: `(u, v, rho_r, status, errors, extras)` (pure; used by `sample` and tests)."""
-        n, m = self.num_dof, 2 * self.num_dof
+        m = 2 * self.num_dof
         fns, errors_upto = self.virtual_input_functions(moments)
         errors = errors_upto(m)(z, t, theta)
         e_last = errors[-1]
@@ -491,8 +548,10 @@ class BacksteppingTVRQP(AbstractController):
         rows_b = [-phi0]
         if self.enforce_barriers:
             rows_A += [jnp.stack([zero, zero, K2]), jnp.stack([zero, zero, -K2])]
-            rows_b += [H1 - kb[1] - self.alpha_hdot * z[-1] + self.alpha_h * h[1],
-                       -H1 - kb[0] + self.alpha_hdot * z[-1] + self.alpha_h * h[0]]
+            rows_b += [
+                H1 - kb[1] - self.alpha_hdot * z[-1] + self.alpha_h * h[1],
+                -H1 - kb[0] + self.alpha_hdot * z[-1] + self.alpha_h * h[0],
+            ]
         # Torque bounds |u| <= u_max + rho_c, written in u = (c0 + v)/b_eff (valid for either sign of b_eff).
         rows_A += [jnp.stack([zero, -one, 1.0 / b_eff]), jnp.stack([zero, -one, -1.0 / b_eff])]
         rows_b += [self.u_max - c0 / b_eff, self.u_max + c0 / b_eff]
@@ -544,13 +603,27 @@ class BacksteppingTVRQP(AbstractController):
             weights, stacks = theta.weights, st.stacks
             targets = jnp.zeros((m - 1,), z.dtype)
         estimates = jnp.einsum("kr,kr->k", theta.weights, phi) if self.networks is not None else jnp.zeros((m - 1,), z.dtype)
-        new = BacksteppingState(theta=AdaptiveParameters(kr, weights), filter=kf, stacks=stacks, u_prev=u,
-                                errors=jnp.stack(errors), estimates=estimates, targets=targets, barrier_gain=ex["kb"],
-                                disturbance_estimate=d_hat, beta=ex["beta"])
+        new = BacksteppingState(
+            theta=AdaptiveParameters(kr, weights),
+            filter=kf,
+            stacks=stacks,
+            u_prev=u,
+            errors=jnp.stack(errors),
+            estimates=estimates,
+            targets=targets,
+            barrier_gain=ex["kb"],
+            disturbance_estimate=d_hat,
+            beta=ex["beta"],
+        )
         z1d_dot = jax.jvp(lambda s: self.reference.value(s)[0], (t,), (jnp.ones_like(t),))[1]
         diag = Diagnostics(
-            tracking_error=jnp.reshape(-errors[0], (1,)), tracking_error_rate=jnp.reshape(z1d_dot - z[1], (1,)),
-            lyapunov=0.5 * errors[-1] ** 2, v_opt=jnp.reshape(v, (1,)), slack=rho_r, qp_status=_status_int(status),
-            barrier=ex["h"], input_limit=jnp.reshape(self.u_max, (1,)).astype(z.dtype),
+            tracking_error=jnp.reshape(-errors[0], (1,)),
+            tracking_error_rate=jnp.reshape(z1d_dot - z[1], (1,)),
+            lyapunov=0.5 * errors[-1] ** 2,
+            v_opt=jnp.reshape(v, (1,)),
+            slack=rho_r,
+            qp_status=_status_int(status),
+            barrier=ex["h"],
+            input_limit=jnp.reshape(self.u_max, (1,)).astype(z.dtype),
         )
         return jnp.reshape(u, (1,)), new, diag

@@ -1,16 +1,20 @@
 r"""Chapter 4's baseline QP-CLBF/FL: a RES-CLF and exponential CBFs on Spong's feedback-linearising coordinates (spec §12).
 
 For the class (4.1) with output $y = q_1$ the relative degree from $u_n$ is $2n$, and the linearising coordinates are
-$y_k = L_f^{k-1}q_1$, $k = 1..2n$, with $\dot y_{2n} = a(z) + b(z)u_n$ (for the flexible joint these are $y_3 = -\frac{MgL}{I}\sin q_1 -
+$y_k = L_f^{k-1}q_1$, $k = 1..2n$, with $\dot y_{2n} = a(z) + b(z)u_n$ (for the flexible joint these are $y_3 = -\frac{MgL}{I}\sin
+q_1 -
 \frac KI(q_1-q_2)$, $b = K/(IJ)$, spec §12). They are computed here by nested `jax.jvp` along the *nominal* field, so the
 construction holds for any $n$; `tests/test_ch4.py` checks it against the closed form of spec §12.
 
 Per sample, with $\epsilon_y = y - [z_1^d, \dots, z_1^{d(2n-1)}]$ and $\mu = a + bu - z_1^{d(2n)}$:
 
-- RES-CLF row $L_FV + L_GV\mu \le -\frac{c_3}{\varepsilon}V + \delta$ ($V = \epsilon_y^TP_\varepsilon\epsilon_y$, the Chapter 2 construction for relative degree $2n$);
-- exponential CBF rows $\ddot h_i + \alpha_{\dot h}\dot h_i + \alpha_hh_i \ge 0$ on $q_n$ with the nominal $\ddot q_n = f_{k,n} + b_0u_n$ (hard);
+- RES-CLF row $L_FV + L_GV\mu \le -\frac{c_3}{\varepsilon}V + \delta$ ($V = \epsilon_y^TP_\varepsilon\epsilon_y$, the Chapter 2
+construction for relative degree $2n$);
+- exponential CBF rows $\ddot h_i + \alpha_{\dot h}\dot h_i + \alpha_hh_i \ge 0$ on $q_n$ with the nominal $\ddot q_n = f_{k,n} +
+b_0u_n$ (hard);
 - torque rows $|u_n| \le \bar u + \rho_c$;
-- $\min \mu^2 + p_\delta\delta^2 + \sigma_c\rho_c^2$ on the shared QP core. No adaptation, no robust terms, no disturbance estimate.
+- $\min \mu^2 + p_\delta\delta^2 + \sigma_c\rho_c^2$ on the shared QP core. No adaptation, no robust terms, no disturbance
+estimate.
 """
 
 import equinox as eqx
@@ -71,13 +75,18 @@ class QPCLBFFL(AbstractController):
             raise ValueError(f"QPCLBFFL.model must be a StrictFeedbackModel, got {type(self.model).__name__}.")
         m = 2 * self.model.num_dof
         if self.clf.P.shape != (m, m):
-            raise ValueError(f"QPCLBFFL.clf must be a RES-CLF on the {m}-chain (relative degree 2n), got P of shape {self.clf.P.shape}.")
+            raise ValueError(
+                f"QPCLBFFL.clf must be a RES-CLF on the {m}-chain (relative degree 2n), got P of shape {self.clf.P.shape}."
+            )
         try:
             for name in ("clf_slack_weight", "torque_slack_weight", "u_max", "alpha_hdot", "alpha_h"):
                 if not float(getattr(self, name)) > 0:
                     raise ValueError(f"QPCLBFFL.{name} must be > 0, got {float(getattr(self, name))}.")
             if not float(self.barrier_upper) > float(self.barrier_lower):
-                raise ValueError(f"QPCLBFFL.barrier_upper must be > barrier_lower = {float(self.barrier_lower)}, got {float(self.barrier_upper)}.")
+                raise ValueError(
+                    f"QPCLBFFL.barrier_upper must be > barrier_lower = {float(self.barrier_lower)}, "
+                    f"got {float(self.barrier_upper)}."
+                )
         except TypeError:
             pass
 
@@ -107,7 +116,10 @@ class QPCLBFFL(AbstractController):
             acc0 = fkn + b0 * offset  # qddot_n at mu = 0
             coef = b0 / b
             rows_A += [jnp.stack([zero, zero, coef]), jnp.stack([zero, zero, -coef])]
-            rows_b += [-acc0 - self.alpha_hdot * z[-1] + self.alpha_h * h[1], acc0 + self.alpha_hdot * z[-1] + self.alpha_h * h[0]]
+            rows_b += [
+                -acc0 - self.alpha_hdot * z[-1] + self.alpha_h * h[1],
+                acc0 + self.alpha_hdot * z[-1] + self.alpha_h * h[0],
+            ]
         rows_A += [jnp.stack([zero, -one, 1.0 / b]), jnp.stack([zero, -one, -1.0 / b])]
         rows_b += [self.u_max - offset, self.u_max + offset]
         weights = jnp.stack([self.clf_slack_weight, self.torque_slack_weight, one])
@@ -115,8 +127,13 @@ class QPCLBFFL(AbstractController):
         mu = sol.z[2]
         u = mu / b + offset
         diag = Diagnostics(
-            tracking_error=jnp.reshape(-eps[0], (1,)), tracking_error_rate=jnp.reshape(-eps[1], (1,)), lyapunov=V,
-            v_opt=jnp.reshape(mu, (1,)), slack=jnp.maximum(sol.z[0], 0.0), qp_status=_status_int(sol.status),
-            barrier=h, input_limit=jnp.reshape(self.u_max, (1,)).astype(z.dtype),
+            tracking_error=jnp.reshape(-eps[0], (1,)),
+            tracking_error_rate=jnp.reshape(-eps[1], (1,)),
+            lyapunov=V,
+            v_opt=jnp.reshape(mu, (1,)),
+            slack=jnp.maximum(sol.z[0], 0.0),
+            qp_status=_status_int(sol.status),
+            barrier=h,
+            input_limit=jnp.reshape(self.u_max, (1,)).astype(z.dtype),
         )
         return jnp.reshape(u, (1,)), (), diag

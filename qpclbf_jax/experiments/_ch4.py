@@ -26,8 +26,10 @@ from ._claims import _claim, register_claims
 from ._registry import ControllerType, Field, PlantType, fail, register_controller, register_plant, register_runner
 
 SAFE_BOUND = 2 * np.pi / 5
-THESIS_TABLE_4_1 = {"Proposed": {"rms_e1": 0.026, "rms_u2": 133.0, "z3_max": 1.250},
-                    "Baseline": {"rms_e1": 0.078, "rms_u2": 2000.0, "z3_max": 1.780}}
+THESIS_TABLE_4_1 = {
+    "Proposed": {"rms_e1": 0.026, "rms_u2": 133.0, "z3_max": 1.250},
+    "Baseline": {"rms_e1": 0.078, "rms_u2": 2000.0, "z3_max": 1.780},
+}
 
 # --------------------------------------------------------------------------------------------- plant
 _FJ_FIELDS = {
@@ -44,8 +46,12 @@ def _build_fj(spec):
     return plant.scaled(spec["parameter_scale"]) if spec["parameter_scale"] != 1.0 else plant
 
 
-register_plant("flexible_joint", PlantType(fields=_FJ_FIELDS, build=_build_fj, state_dim=4,
-                                           perturb=lambda p, scale=1.0: p.scaled(scale), sweep_axes={"scale": 0.0}))
+register_plant(
+    "flexible_joint",
+    PlantType(
+        fields=_FJ_FIELDS, build=_build_fj, state_dim=4, perturb=lambda p, scale=1.0: p.scaled(scale), sweep_axes={"scale": 0.0}
+    ),
+)
 
 # --------------------------------------------------------------------------------------------- controllers
 _CBF = {
@@ -63,30 +69,42 @@ _PROPOSED = {
     "widths": Field("vector", [1.0, 1.0, 1.0, 1.0], positive=True, doc="a_1..a_2n (spec §15 #7)"),
     "gain_rates": Field("vector", [5.0, 5.0, 5.0, 5.0], positive=True, doc="l_i of (4.46)"),
     "gain_leakage": Field("vector", [0.01, 0.01, 0.01, 0.01], nonnegative=True, doc="sigma_i of (4.46)"),
-    "gain_bound": Field("number", 50.0, positive=True, doc="k_r,max"), "gain_tolerance": Field("number", 0.1, positive=True),
+    "gain_bound": Field("number", 50.0, positive=True, doc="k_r,max"),
+    "gain_tolerance": Field("number", 0.1, positive=True),
     "gain_init": Field("number", 0.0, nonnegative=True),
     "networks": Field("bool", True, doc="RBF networks on (false: f-hat = 0, robust gains only)"),
-    "num_nodes": Field("int", 25, positive=True), "node_width": Field("number", 1.0, positive=True),
-    "node_bias": Field("number", 1.0, positive=True), "network_seed": Field("int", 0, nonnegative=True),
+    "num_nodes": Field("int", 25, positive=True),
+    "node_width": Field("number", 1.0, positive=True),
+    "node_bias": Field("number", 1.0, positive=True),
+    "network_seed": Field("int", 0, nonnegative=True),
     "half_widths": Field("vector", [1.2, 3.0, 1.26, 6.0], positive=True, doc="RBF box half-widths per z entry (spec §15 #11)"),
     "adaptation_gain": Field("number", 10.0, positive=True, doc="Gamma_f^-1 (scalar)"),
     "leakage": Field("number", 1e-3, nonnegative=True, doc="sigma_f"),
-    "capacity": Field("int", 30, positive=True), "record_every": Field("int", 10, positive=True),
+    "capacity": Field("int", 30, positive=True),
+    "record_every": Field("int", 10, positive=True),
     "record_threshold": Field("number", 0.1, positive=True),
-    "Kb0": Field("number", 2.0, positive=True, doc="kernel barrier gain (4.63)"), "rho": Field("number", 0.05, positive=True),
+    "Kb0": Field("number", 2.0, positive=True, doc="kernel barrier gain (4.63)"),
+    "rho": Field("number", 0.05, positive=True),
     "clf_slack_weight": Field("number", 100.0, positive=True, doc="sigma_r"),
     "last_step": Field("string", "exact", choices=("exact", "literal")),
-    "kf_jerk": Field("number", 100.0, positive=True), "kf_position_std": Field("number", 1e-4, positive=True),
+    "kf_jerk": Field("number", 100.0, positive=True),
+    "kf_position_std": Field("number", 1e-4, positive=True),
     "kf_velocity_std": Field("number", 1e-3, positive=True),
 }
-_BASELINE = {**_CBF, "epsilon": Field("number", 0.1, positive=True, doc="RES-CLF epsilon (spec §12)"),
-             "clf_slack_weight": Field("number", 1e4, positive=True, doc="p_delta")}
+_BASELINE = {
+    **_CBF,
+    "epsilon": Field("number", 0.1, positive=True, doc="RES-CLF epsilon (spec §12)"),
+    "clf_slack_weight": Field("number", 1e4, positive=True, doc="p_delta"),
+}
 
 
 def _check_cbf(where, spec):
     if 4 * spec["alpha_h"] > spec["alpha_hdot"] ** 2:
-        fail(f"{where}.alpha_h", f"expected alpha_h <= alpha_hdot^2/4 = {spec['alpha_hdot'] ** 2 / 4} (real CBF roots, spec §8), "
-             f"got {spec['alpha_h']}")
+        fail(
+            f"{where}.alpha_h",
+            f"expected alpha_h <= alpha_hdot^2/4 = {spec['alpha_hdot'] ** 2 / 4} (real CBF roots, spec §8), "
+            f"got {spec['alpha_h']}",
+        )
     if spec.get("gain_init", 0.0) > spec.get("gain_bound", np.inf):
         fail(f"{where}.gain_init", f"expected <= gain_bound = {spec['gain_bound']}, got {spec['gain_init']}")
 
@@ -94,34 +112,79 @@ def _check_cbf(where, spec):
 def build_proposed(spec, model, reference):
     """`BacksteppingTVRQP` from a validated `[controller]` table (`model` is the nominal plant)."""
     n = model.num_dof
-    for name, length in (("gains", 2 * n - 1), ("widths", 2 * n), ("gain_rates", 2 * n), ("gain_leakage", 2 * n),
-                         ("half_widths", 2 * n)):
+    for name, length in (
+        ("gains", 2 * n - 1),
+        ("widths", 2 * n),
+        ("gain_rates", 2 * n),
+        ("gain_leakage", 2 * n),
+        ("half_widths", 2 * n),
+    ):
         if len(spec[name]) != length:
             fail(f"controller.{name}", f"expected {length} numbers for n = {n}, got {len(spec[name])}")
     dt = spec["sample_period"]
-    nets = (random_networks(jax.random.PRNGKey(spec["network_seed"]), n, spec["num_nodes"], spec["half_widths"],
-                            spec["node_width"], spec["node_bias"]) if spec["networks"] else None)
+    nets = (
+        random_networks(
+            jax.random.PRNGKey(spec["network_seed"]),
+            n,
+            spec["num_nodes"],
+            spec["half_widths"],
+            spec["node_width"],
+            spec["node_bias"],
+        )
+        if spec["networks"]
+        else None
+    )
     b = spec["barrier_bound"]
     return BacksteppingTVRQP(
-        reference=reference, model=StrictFeedbackModel(model), networks=nets,
+        reference=reference,
+        model=StrictFeedbackModel(model),
+        networks=nets,
         estimator=KinematicKalmanFilter(dt, spec["kf_jerk"], spec["kf_position_std"], spec["kf_velocity_std"], lag=1),
-        gains=jnp.asarray(spec["gains"]), clf_rate=spec["clf_rate"], widths=jnp.asarray(spec["widths"]),
-        gain_rates=jnp.asarray(spec["gain_rates"]), gain_leakage=jnp.asarray(spec["gain_leakage"]), gain_bound=spec["gain_bound"],
-        gain_tolerance=spec["gain_tolerance"], gain_init=spec["gain_init"], adaptation_gain=spec["adaptation_gain"],
-        leakage=spec["leakage"], barrier_lower=-b, barrier_upper=b, alpha_hdot=spec["alpha_hdot"], alpha_h=spec["alpha_h"],
-        Kb0=spec["Kb0"], rho=spec["rho"], clf_slack_weight=spec["clf_slack_weight"], torque_slack_weight=spec["torque_slack_weight"],
-        u_max=spec["u_max"], dt=dt, capacity=spec["capacity"], record_every=spec["record_every"],
-        record_threshold=spec["record_threshold"], enforce_barriers=spec["enforce_barriers"], last_step=spec["last_step"])
+        gains=jnp.asarray(spec["gains"]),
+        clf_rate=spec["clf_rate"],
+        widths=jnp.asarray(spec["widths"]),
+        gain_rates=jnp.asarray(spec["gain_rates"]),
+        gain_leakage=jnp.asarray(spec["gain_leakage"]),
+        gain_bound=spec["gain_bound"],
+        gain_tolerance=spec["gain_tolerance"],
+        gain_init=spec["gain_init"],
+        adaptation_gain=spec["adaptation_gain"],
+        leakage=spec["leakage"],
+        barrier_lower=-b,
+        barrier_upper=b,
+        alpha_hdot=spec["alpha_hdot"],
+        alpha_h=spec["alpha_h"],
+        Kb0=spec["Kb0"],
+        rho=spec["rho"],
+        clf_slack_weight=spec["clf_slack_weight"],
+        torque_slack_weight=spec["torque_slack_weight"],
+        u_max=spec["u_max"],
+        dt=dt,
+        capacity=spec["capacity"],
+        record_every=spec["record_every"],
+        record_threshold=spec["record_threshold"],
+        enforce_barriers=spec["enforce_barriers"],
+        last_step=spec["last_step"],
+    )
 
 
 def build_baseline(spec, model, reference):
     """`QPCLBFFL` from a validated `[controller]` table."""
     m = 2 * model.num_dof
     b = spec["barrier_bound"]
-    return QPCLBFFL(reference=reference, model=StrictFeedbackModel(model), clf=rapid_exponential_clf(jnp.eye(m), spec["epsilon"]),
-                    clf_slack_weight=spec["clf_slack_weight"], torque_slack_weight=spec["torque_slack_weight"], u_max=spec["u_max"],
-                    barrier_lower=-b, barrier_upper=b, alpha_hdot=spec["alpha_hdot"], alpha_h=spec["alpha_h"],
-                    enforce_barriers=spec["enforce_barriers"])
+    return QPCLBFFL(
+        reference=reference,
+        model=StrictFeedbackModel(model),
+        clf=rapid_exponential_clf(jnp.eye(m), spec["epsilon"]),
+        clf_slack_weight=spec["clf_slack_weight"],
+        torque_slack_weight=spec["torque_slack_weight"],
+        u_max=spec["u_max"],
+        barrier_lower=-b,
+        barrier_upper=b,
+        alpha_hdot=spec["alpha_hdot"],
+        alpha_h=spec["alpha_h"],
+        enforce_barriers=spec["enforce_barriers"],
+    )
 
 
 register_controller("backstepping_tvr_qp", ControllerType(fields=_PROPOSED, build=build_proposed, check=_check_cbf))
@@ -145,9 +208,16 @@ def table_metrics(traj, bound=SAFE_BOUND):
     n = traj.xs.shape[-1] // 2
     qn = traj.xs[:, n - 1]
     z3_max = jnp.where(traj.metrics.barrier_violation > 0, bound + traj.metrics.barrier_violation, jnp.max(jnp.abs(qn)))
-    return {"rms_e1": traj.metrics.rmse[0], "rms_u2": traj.metrics.rms_u[0], "z3_max": z3_max,
-            "violation": jnp.maximum(z3_max - bound, 0.0), "diverged": traj.diverged, "peak_u": traj.metrics.peak_u[0],
-            "rmse_rate": traj.metrics.rmse_rate[0], "relaxed_fraction": traj.metrics.relaxed_fraction}
+    return {
+        "rms_e1": traj.metrics.rmse[0],
+        "rms_u2": traj.metrics.rms_u[0],
+        "z3_max": z3_max,
+        "violation": jnp.maximum(z3_max - bound, 0.0),
+        "diverged": traj.diverged,
+        "peak_u": traj.metrics.peak_u[0],
+        "rmse_rate": traj.metrics.rmse_rate[0],
+        "relaxed_fraction": traj.metrics.relaxed_fraction,
+    }
 
 
 def true_lumps(controller: BacksteppingTVRQP, plant, disturbance, traj):
@@ -280,15 +350,29 @@ def run_table(scenario, out_dir: Path, progress):
         timings[variant["label"]] = {"seconds_including_compile": time.perf_counter() - start}
         table = {k: float(v) for k, v in table_metrics(traj).items() if k in ("rms_e1", "rms_u2", "z3_max", "violation")}
         h = np.asarray(traj.diagnostics.barrier)
-        res = {**_to_numpy(traj.metrics), **table, "min_h": float(h.min()) if h.size else float("nan"),
-               "relaxed_samples": int(np.sum(np.asarray(traj.diagnostics.qp_status) != 0)), "type": variant["type"]}
-        run = {"kind": _kind(variant), "ts": np.asarray(traj.ts), "xs": np.asarray(to_z(traj.xs)),
-               "e1": -np.asarray(traj.diagnostics.tracking_error)[:, 0], "lumps": None}
+        res = {
+            **_to_numpy(traj.metrics),
+            **table,
+            "min_h": float(h.min()) if h.size else float("nan"),
+            "relaxed_samples": int(np.sum(np.asarray(traj.diagnostics.qp_status) != 0)),
+            "type": variant["type"],
+        }
+        run = {
+            "kind": _kind(variant),
+            "ts": np.asarray(traj.ts),
+            "xs": np.asarray(to_z(traj.xs)),
+            "e1": -np.asarray(traj.diagnostics.tracking_error)[:, 0],
+            "lumps": None,
+        }
         if run["kind"] == "proposed":
             ds = traj.discrete_states
             kr = np.asarray(ds.theta.robust_gains)
-            res.update(kr_max_reached=float(kr.max()), kr_bound=float(controller.gain_ultimate_bound), kr_final=kr[-1].tolist(),
-                       beta_range=[float(np.min(ds.beta)), float(np.max(ds.beta))])
+            res.update(
+                kr_max_reached=float(kr.max()),
+                kr_bound=float(controller.gain_ultimate_bound),
+                kr_final=kr[-1].tolist(),
+                beta_range=[float(np.min(ds.beta)), float(np.max(ds.beta))],
+            )
             run.update(kr=kr, h=h, kb=np.asarray(ds.barrier_gain))
             if controller.networks is not None:
                 progress("  true unknown functions at the saved samples (for Fig. 4.1)...")
@@ -296,22 +380,29 @@ def run_table(scenario, out_dir: Path, progress):
                 est = np.asarray(ds.estimates)
                 half = lumps.shape[0] // 4
                 err = np.abs(est - lumps)
-                res.update(estimate_rms_error_first_quarter=np.sqrt(np.mean(err[:half] ** 2, axis=0)).tolist(),
-                           estimate_rms_error_last_quarter=np.sqrt(np.mean(err[-half:] ** 2, axis=0)).tolist(),
-                           lump_rms=np.sqrt(np.mean(lumps**2, axis=0)).tolist())
+                res.update(
+                    estimate_rms_error_first_quarter=np.sqrt(np.mean(err[:half] ** 2, axis=0)).tolist(),
+                    estimate_rms_error_last_quarter=np.sqrt(np.mean(err[-half:] ** 2, axis=0)).tolist(),
+                    lump_rms=np.sqrt(np.mean(lumps**2, axis=0)).tolist(),
+                )
                 run.update(lumps=lumps, estimates=est)
         runs[variant["label"]] = run
         results[variant["label"]] = res
         progress(f"  RMS e1 {table['rms_e1']:.4g} rad, RMS u2 {table['rms_u2']:.4g} N m, |z3|max {table['z3_max']:.4g} rad")
     figures = _plot_case(scenario, reference, runs, out_dir / scenario.name)
-    lines = [f"# {scenario.title}: Table 4.1 regenerated (ours) next to the thesis", "",
-             "| Controller | RMSe1 (rad) ours | thesis | RMSu2 (N.m) ours | thesis | abs z3 max (rad) ours | thesis |",
-             "|---|---|---|---|---|---|---|"]
+    lines = [
+        f"# {scenario.title}: Table 4.1 regenerated (ours) next to the thesis",
+        "",
+        "| Controller | RMSe1 (rad) ours | thesis | RMSu2 (N.m) ours | thesis | abs z3 max (rad) ours | thesis |",
+        "|---|---|---|---|---|---|---|",
+    ]
     for v in scenario.variants:
         r = results[v["label"]]
         t = THESIS_TABLE_4_1["Proposed" if _kind(v) == "proposed" else "Baseline"]
-        lines.append(f"| {v['label']} | {r['rms_e1']:.4f} | {t['rms_e1']} | {r['rms_u2']:.4g} | {t['rms_u2']:g} | "
-                     f"{r['z3_max']:.4f} | {t['z3_max']} |")
+        lines.append(
+            f"| {v['label']} | {r['rms_e1']:.4f} | {t['rms_e1']} | {r['rms_u2']:.4g} | {t['rms_u2']:g} | "
+            f"{r['z3_max']:.4f} | {t['z3_max']} |"
+        )
     lines += ["", f"Safe set: abs(z3) <= 2 pi/5 = {SAFE_BOUND:.4f} rad; horizon {scenario.simulation['t_final']} s."]
     (out_dir / f"{scenario.name}_table.md").write_text("\n".join(lines) + "\n")
     return {"results": results, "timings": timings, "figures": figures, "table_4_1_thesis": THESIS_TABLE_4_1}
@@ -362,8 +453,9 @@ def run_sweep(scenario, out_dir: Path, progress):
         size = errs.size * scales.size
         progress(f"'{variant['label']}': {size} members x {round(sim['t_final'] / sim['dt'])} steps, one vmapped call...")
         start = time.perf_counter()
-        out = sweep_members(plant, controller, x0, disturbance, errs, scales, t_final=sim["t_final"], dt=sim["dt"],
-                            save_every=sim["save_every"])
+        out = sweep_members(
+            plant, controller, x0, disturbance, errs, scales, t_final=sim["t_final"], dt=sim["dt"], save_every=sim["save_every"]
+        )
         elapsed = time.perf_counter() - start
         steps = size * round(sim["t_final"] / sim["dt"])
         timings[variant["label"]] = {"seconds_including_compile": elapsed, "sim_steps_per_second": steps / elapsed}
@@ -372,7 +464,9 @@ def run_sweep(scenario, out_dir: Path, progress):
         progress(f"  {elapsed:.1f} s; {int(np.sum(out['violation'] > 1e-6))} of {size} members leave the safe set")
     fig, axs = plt.subplots(2, len(results), figsize=(5 * len(results), 8), squeeze=False)
     for j, (label, out) in enumerate(results.items()):
-        for i, (key, name) in enumerate((("violation", "safety violation max(|z3| - 2π/5, 0) (rad)"), ("rms_e1", "RMS e1 (rad)"))):
+        for i, (key, name) in enumerate(
+            (("violation", "safety violation max(|z3| - 2π/5, 0) (rad)"), ("rms_e1", "RMS e1 (rad)"))
+        ):
             ax = axs[i, j]
             im = ax.pcolormesh(scales, 100 * errs, out[key], shading="nearest", cmap="viridis")
             fig.colorbar(im, ax=ax)
@@ -383,8 +477,12 @@ def run_sweep(scenario, out_dir: Path, progress):
     path = out_dir / f"{scenario.name}_grid.png"
     fig.savefig(path, dpi=110)
     plt.close(fig)
-    return {"axes": {"parameter_error": errs.tolist(), "disturbance_scale": scales.tolist()}, "results": results,
-            "timings": timings, "figures": [path.name]}
+    return {
+        "axes": {"parameter_error": errs.tolist(), "disturbance_scale": scales.tolist()},
+        "results": results,
+        "timings": timings,
+        "figures": [path.name],
+    }
 
 
 # --------------------------------------------------------------------------------------------- claims
@@ -403,28 +501,53 @@ def _table_claims(scenario, output):
         p = output["results"][prop]
         tag = f"'{prop}'"
         claims += [
-            _claim(f"§4.7: {tag} tracks better than QP-CLBF/FL (RMS e1)", p["rms_e1"] < b["rms_e1"],
-                   f"{p['rms_e1']:.4g} vs {b['rms_e1']:.4g} rad ({100 * (1 - p['rms_e1'] / b['rms_e1']):.0f} % better; thesis 67 %)"),
-            _claim(f"§4.7: {tag} needs less torque than QP-CLBF/FL (RMS u2)", p["rms_u2"] < b["rms_u2"],
-                   f"{p['rms_u2']:.4g} vs {b['rms_u2']:.4g} N m (thesis 93 % lower: 133 vs 2000)"),
-            _claim(f"§4.7: the baseline leaves the safe set |z3| <= 2π/5 while {tag} does not",
-                   b["z3_max"] > SAFE_BOUND and p["z3_max"] <= SAFE_BOUND,
-                   f"|z3|max {p['z3_max']:.4f} vs baseline {b['z3_max']:.4f}, bound {SAFE_BOUND:.4f} (thesis 1.250 / 1.780, "
-                   f"baseline violation 42 %; ours {100 * max(b['z3_max'] - SAFE_BOUND, 0) / SAFE_BOUND:.1f} %)"),
-            _claim(f"Theorem 5: h1, h2 >= -1e-6 at every sample under the TVRZCBF, {tag}",
-                   p["min_h"] >= -1e-6 and p["barrier_violation"] <= 1e-6, f"min h = {p['min_h']:.3g}, peak violation {p['barrier_violation']:.3g}"),
-            _claim(f"Def. 16 (i): every k_ri <= k_r,max sqrt(1+nu), {tag}", p["kr_max_reached"] <= p["kr_bound"] * (1 + 1e-9),
-                   f"max k_r = {p['kr_max_reached']:.4f}, bound {p['kr_bound']:.4f}"),
-            _claim(f"Table 4.1 magnitude: {tag} RMS e1 within a factor 2 of the thesis's 0.026 rad", 0.013 <= p["rms_e1"] <= 0.052,
-                   f"{p['rms_e1']:.4f} rad"),
-            _claim(f"spec §3.3: the exact last step stays regular, b_eff = b0 (1 - beta) never changes sign, {tag}",
-                   p["beta_range"][1] < 1.0 or p["beta_range"][0] > 1.0, f"beta in [{p['beta_range'][0]:.3g}, {p['beta_range'][1]:.3g}]"),
+            _claim(
+                f"§4.7: {tag} tracks better than QP-CLBF/FL (RMS e1)",
+                p["rms_e1"] < b["rms_e1"],
+                f"{p['rms_e1']:.4g} vs {b['rms_e1']:.4g} rad ({100 * (1 - p['rms_e1'] / b['rms_e1']):.0f} % better; thesis 67 %)",
+            ),
+            _claim(
+                f"§4.7: {tag} needs less torque than QP-CLBF/FL (RMS u2)",
+                p["rms_u2"] < b["rms_u2"],
+                f"{p['rms_u2']:.4g} vs {b['rms_u2']:.4g} N m (thesis 93 % lower: 133 vs 2000)",
+            ),
+            _claim(
+                f"§4.7: the baseline leaves the safe set |z3| <= 2π/5 while {tag} does not",
+                b["z3_max"] > SAFE_BOUND and p["z3_max"] <= SAFE_BOUND,
+                f"|z3|max {p['z3_max']:.4f} vs baseline {b['z3_max']:.4f}, bound {SAFE_BOUND:.4f} (thesis 1.250 / 1.780, "
+                f"baseline violation 42 %; ours {100 * max(b['z3_max'] - SAFE_BOUND, 0) / SAFE_BOUND:.1f} %)",
+            ),
+            _claim(
+                f"Theorem 5: h1, h2 >= -1e-6 at every sample under the TVRZCBF, {tag}",
+                p["min_h"] >= -1e-6 and p["barrier_violation"] <= 1e-6,
+                f"min h = {p['min_h']:.3g}, peak violation {p['barrier_violation']:.3g}",
+            ),
+            _claim(
+                f"Def. 16 (i): every k_ri <= k_r,max sqrt(1+nu), {tag}",
+                p["kr_max_reached"] <= p["kr_bound"] * (1 + 1e-9),
+                f"max k_r = {p['kr_max_reached']:.4f}, bound {p['kr_bound']:.4f}",
+            ),
+            _claim(
+                f"Table 4.1 magnitude: {tag} RMS e1 within a factor 2 of the thesis's 0.026 rad",
+                0.013 <= p["rms_e1"] <= 0.052,
+                f"{p['rms_e1']:.4f} rad",
+            ),
+            _claim(
+                f"spec §3.3: the exact last step stays regular, b_eff = b0 (1 - beta) never changes sign, {tag}",
+                p["beta_range"][1] < 1.0 or p["beta_range"][0] > 1.0,
+                f"beta in [{p['beta_range'][0]:.3g}, {p['beta_range'][1]:.3g}]",
+            ),
         ]
         if "estimate_rms_error_last_quarter" in p:
             first, last = np.asarray(p["estimate_rms_error_first_quarter"]), np.asarray(p["estimate_rms_error_last_quarter"])
-            claims.append(_claim(f"Fig. 4.1: {tag}'s RBF estimates identify the unknown lumps (RMS error, last quarter < first, every step)",
-                                 bool(np.all(last < first)), f"first quarter {np.round(first, 3).tolist()}, last {np.round(last, 3).tolist()}, "
-                                 f"lump RMS {np.round(p['lump_rms'], 3).tolist()}"))
+            claims.append(
+                _claim(
+                    f"Fig. 4.1: {tag}'s RBF estimates identify the unknown lumps (RMS error, last quarter < first, every step)",
+                    bool(np.all(last < first)),
+                    f"first quarter {np.round(first, 3).tolist()}, last {np.round(last, 3).tolist()}, "
+                    f"lump RMS {np.round(p['lump_rms'], 3).tolist()}",
+                )
+            )
     return claims
 
 
@@ -434,8 +557,14 @@ def _sweep_claims(scenario, output):
     p, b = output["results"][prop], output["results"][base]
     vp, vb = np.asarray(p["violation"]), np.asarray(b["violation"])
     return [
-        _claim("sweep: the proposed controller stays in the safe set in at least as many members as the baseline",
-               np.sum(vp <= 1e-6) >= np.sum(vb <= 1e-6), f"safe members: proposed {int(np.sum(vp <= 1e-6))}, baseline {int(np.sum(vb <= 1e-6))} of {vp.size}"),
-        _claim("sweep: the proposed controller tracks better (median RMS e1 over the grid)",
-               np.nanmedian(p["rms_e1"]) < np.nanmedian(b["rms_e1"]), f"{np.nanmedian(p['rms_e1']):.4g} vs {np.nanmedian(b['rms_e1']):.4g} rad"),
+        _claim(
+            "sweep: the proposed controller stays in the safe set in at least as many members as the baseline",
+            np.sum(vp <= 1e-6) >= np.sum(vb <= 1e-6),
+            f"safe members: proposed {int(np.sum(vp <= 1e-6))}, baseline {int(np.sum(vb <= 1e-6))} of {vp.size}",
+        ),
+        _claim(
+            "sweep: the proposed controller tracks better (median RMS e1 over the grid)",
+            np.nanmedian(p["rms_e1"]) < np.nanmedian(b["rms_e1"]),
+            f"{np.nanmedian(p['rms_e1']):.4g} vs {np.nanmedian(b['rms_e1']):.4g} rad",
+        ),
     ]

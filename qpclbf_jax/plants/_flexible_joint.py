@@ -3,7 +3,8 @@ r"""Series-elastic chains with a diagonal inertia matrix: the class (4.1) of Cha
 $n$ rotors on one axis, coupled by torsional springs: rotor 1 is the link (gravity acts on it), rotor $n$ is
 the motor (the only actuated coordinate), and rotors $2..n-1$ are intermediate elastic stages.
 
-$$M = \mathrm{diag}(I_1,\dots,I_n),\qquad \mathcal V(q) = MgL(1-\cos q_1) + \sum_{i=1}^{n-1}\tfrac12K_i(q_i-q_{i+1})^2,\qquad C \equiv 0,$$
+$$M = \mathrm{diag}(I_1,\dots,I_n),\qquad \mathcal V(q) = MgL(1-\cos q_1) + \sum_{i=1}^{n-1}\tfrac12K_i(q_i-q_{i+1})^2,\qquad C
+\equiv 0,$$
 
 so $G(q) = \nabla\mathcal V$ and the rows of (4.1) read $I_i\ddot q_i + g_i(q) = \delta_{in}u + d_i$. For $n = 2$ this is the
 single-link flexible-joint robot (4.117) of Spong, with $I_1 = I$ (link), $I_2 = J$ (motor) and the spring $K$.
@@ -64,7 +65,7 @@ class AbstractSeriesElasticChain(AbstractUnderactuatedPlant):
             raise ValueError(f"{name}.gravity_torque must be >= 0, got {float(self.gravity_torque)}.")
 
     def mass_matrix(self, q):
-        """$\\mathrm{diag}(I_1..I_n)$ (class (4.1): diagonal inertia)."""
+        r"""$\mathrm{diag}(I_1..I_n)$ (class (4.1): diagonal inertia)."""
         return jnp.diag(self.inertias).astype(jnp.result_type(q, self.inertias))
 
     def potential_energy(self, q):
@@ -89,8 +90,11 @@ class AbstractSeriesElasticChain(AbstractUnderactuatedPlant):
     def scaled(self, factor: Float[ArrayLike, ""]) -> "AbstractSeriesElasticChain":
         """Every parameter multiplied by `factor` (a nominal model true/1.4 is `scaled(1/1.4)`, spec §15 #4)."""
         f = as_inexact(factor)
-        return eqx.tree_at(lambda p: (p.inertias, p.stiffness, p.gravity_torque), self,
-                           (f * self.inertias, f * self.stiffness, f * self.gravity_torque))
+        return eqx.tree_at(
+            lambda p: (p.inertias, p.stiffness, p.gravity_torque),
+            self,
+            (f * self.inertias, f * self.stiffness, f * self.gravity_torque),
+        )
 
     # ------------------------------------------------------------------ Chapter 4 state ordering
     def to_strict_feedback_state(self, x: Float[Array, " 2n"]) -> Float[Array, " 2n"]:
