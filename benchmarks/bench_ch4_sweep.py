@@ -85,7 +85,9 @@ def numpy_baseline(
                 z = -Hinv @ AS.T @ lam
             else:
                 lam, z = np.zeros(0), np.zeros(3)
-            if np.all(lam >= -1e-9) and np.all(A @ z <= b + 1e-9):
+            # relative tolerances: the RES-CLF row carries eps^-3-scaled numbers (~1e6)
+            tol = 1e-8 * (1 + np.abs(b).max())
+            if np.all(lam >= -1e-9 * (1 + np.abs(lam).max(initial=0))) and np.all(A @ z <= b + tol):
                 cost = z @ H @ z
                 if best is None or cost < best[0]:
                     best = (cost, z)
