@@ -275,7 +275,7 @@ def _plot_case(scenario, reference, runs, path_prefix: Path):
         axs[0].plot(ts, r["xs"][:, 0], label="$z_1$")
         axs[0].set_xlabel("t (s)")
         axs[0].legend()
-        axs[1].plot(r["xs"][:, 0], r["xs"][:, r["xs"].shape[1] // 2], lw=0.6)
+        axs[1].plot(r["xs"][:, 0], r["xs"][:, 1], lw=0.6)  # (z1, z2) = (q1, q1-dot)
         axs[1].set_xlabel("$z_1$")
         axs[1].set_ylabel("$z_2$")
         axs[1].set_title("phase portrait")
@@ -302,9 +302,8 @@ def _plot_case(scenario, reference, runs, path_prefix: Path):
     fig, axs = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
     for lbl in prop + base:
         r = runs[lbl]
-        n = r["xs"].shape[1] // 2
         axs[0].plot(r["ts"], r["e1"], lw=0.8, label=lbl)
-        axs[1].plot(r["ts"], r["xs"][:, n - 1], lw=0.8, label=lbl)
+        axs[1].plot(r["ts"], r["xs"][:, -2], lw=0.8, label=lbl)  # z_{2n-1} = q_n
     for s in (1, -1):
         axs[1].axhline(s * SAFE_BOUND, color="r", ls="--", lw=0.8)
     axs[0].set_ylabel("$e_1$ (rad)")
