@@ -1,6 +1,8 @@
 """Chapter 4: plant, strict-feedback form, last-step coefficient, baseline coordinates, laws and validation (fast, no closed
 loop)."""
 
+import pathlib
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -85,7 +87,9 @@ def test_e1_dynamics_and_virtual_inputs_for_n3():
     e1_dot = zdot[0] - jax.jvp(lambda s: ctrl.reference.value(s)[0], (t,), (1.0,))[1]
     np.testing.assert_allclose(e1_dot, -5.0 * errors[0] + errors[1], rtol=1e-10)
     # Even step 2 (4.16) with exact model, no disturbance, no networks: de2/dt = -k2 e2 + e3 - kr2 tanh (kr = 0).
-    e2 = lambda z, t: z[1] - fns[1](z, t, th)
+    def e2(z, t, th):
+        return z[1] - fns[1](z, t, th)
+
     rates = ctrl._laws(z, t, th, [errors[0]], moments, 1)
     e2_dot = jax.jvp(e2, (z, t, th), (zdot, jnp.ones_like(t), rates))[1]
     np.testing.assert_allclose(e2_dot, -5.0 * errors[1] + errors[2], rtol=1e-9)
@@ -155,7 +159,7 @@ def test_scenarios_parse_and_reject_bad_fields():
     assert [v["type"] for v in sc.variants].count("backstepping_tvr_qp") >= 1
     assert "noise" in sc.proposals
     load_scenario("ch4-sweep-flexible-joint")
-    data = tomllib.loads(open(sc.source).read())
+    data = tomllib.loads(pathlib.Path(sc.source).read_text())
     data["controller"]["alpha_h"] = 500.0
     with pytest.raises(ValueError, match="controller.alpha_h"):
         parse_scenario(data)
