@@ -306,6 +306,11 @@ def _plot_case(scenario, reference, runs, path_prefix: Path):
         axs[1].plot(r["ts"], r["xs"][:, -2], lw=0.8, label=lbl)  # z_{2n-1} = q_n
     for s in (1, -1):
         axs[1].axhline(s * SAFE_BOUND, color="r", ls="--", lw=0.8)
+    # Fixed limits around the safe set, so a run that loses the loop does not flatten the others (its peak is in the title).
+    axs[0].set_ylim(-1.0, 1.0)
+    axs[1].set_ylim(-2.0, 2.0)
+    peaks = ", ".join(f"{lbl}: {np.max(np.abs(runs[lbl]['xs'][:, -2])):.3g}" for lbl in prop + base)
+    axs[1].set_title(f"|z3|max (rad): {peaks}", fontsize=7)
     axs[0].set_ylabel("$e_1$ (rad)")
     axs[1].set_ylabel("$z_3 = q_2$ (rad)")
     axs[1].set_xlabel("t (s)")
