@@ -24,7 +24,17 @@ def main(argv=None) -> int:
     sub.add_parser("list", help="list the shipped scenarios")
     check = sub.add_parser("check", help="validate a scenario file without running it")
     check.add_argument("scenario")
+    tune = sub.add_parser("tune", help="tune a scenario's gains by gradient and compare with a grid search (same run count)")
+    tune.add_argument("scenario", help="a scenario with a tuning preset (see `qpclbf tune --list`)", nargs="?")
+    tune.add_argument("--out", default="results", help="output folder (default: ./results)")
+    tune.add_argument("--quick", action="store_true", help="reduced horizon, batch and grid, for smoke tests")
+    tune.add_argument("--steps", type=int, default=None, help="gradient steps (default: as many as grid points)")
+    tune.add_argument("--lr", type=float, default=None, help="Adam step in the log-gains (default: the preset's)")
+    tune.add_argument("--list", action="store_true", help="list the scenarios with a tuning preset")
+    tune.add_argument("--quiet", action="store_true", help="no progress messages")
     args = parser.parse_args(argv)
+    if args.command == "tune":
+        return _tune(args)
 
     from .experiments import Progress, available_scenarios, load_scenario, run_scenario
 
@@ -46,6 +56,27 @@ def main(argv=None) -> int:
     output = run_scenario(scenario, args.out, quick=args.quick, progress=Progress(enabled=not args.quiet))
     print(output["table"])
     print(f"\nwrote {args.out}/{scenario.name}.json and " + ", ".join(f"{args.out}/{f}" for f in output["figures"]))
+    return 0
+
+
+def _tune(args) -> int:
+    from .experiments import Progress
+    from .tuning import available_presets, format_tuning, run_tuning
+
+    if args.list or args.scenario is None:
+        print("\n".join(available_presets()))
+        return 0 if args.list else 2
+    if args.scenario not in available_presets():
+        print(f"qpclbf: no tuning preset for {args.scenario!r}; presets: {available_presets()}", file=sys.stderr)
+        return 2
+    if args.steps is not None and args.steps < 1:
+        print(f"qpclbf: --steps must be >= 1, got {args.steps}", file=sys.stderr)
+        return 2
+    _enable_x64()
+    output = run_tuning(args.scenario, args.out, quick=args.quick, max_steps=args.steps, learning_rate=args.lr,
+                        progress=None if args.quiet else Progress())
+    print(format_tuning(output))
+    print(f"\nwrote {output['json']} and " + ", ".join(f"{args.out}/{f}" for f in output["figures"]))
     return 0
 
 

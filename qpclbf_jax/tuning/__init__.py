@@ -25,6 +25,13 @@ from ._objectives import (
     smooth_peak as smooth_peak,
     smooth_violation as smooth_violation,
 )
+from ._presets import (
+    PRESETS as PRESETS,
+    TuningPreset as TuningPreset,
+    available_presets as available_presets,
+    format_tuning as format_tuning,
+    run_tuning as run_tuning,
+)
 from ._scenario import (
     batch_objective as batch_objective,
     batch_size as batch_size,
