@@ -1,0 +1,90 @@
+"""A batch of independent closed-loop runs split over every local device (and, with `jax.distributed`, every host).
+
+Single host: `XLA_FLAGS=--xla_force_host_platform_device_count=N` (set before JAX starts) makes one
+CPU device per core; on a GPU/TPU machine every accelerator is a device. `sharded_map` places the
+batch axis on a one-dimensional `Mesh` over `jax.devices()` and runs the same function on each
+shard with `jax.shard_map`: every member computes exactly what it computes unsharded.
+
+Several hosts (`jax.distributed`): start one process per host with the same script; after
+`jax.distributed.initialize(...)`, `jax.devices()` lists the devices of *all* hosts, so the same
+`sharded_map` call spans them (each process feeds and receives the shards of its own devices,
+`jax.experimental.multihost_utils.process_allgather` collects the results). A launch example::
+
+    # host 0 (coordinator, 10.0.0.1) and host 1, each with 8 local devices:
+    #   python mc.py --coordinator 10.0.0.1:1234 --num-processes 2 --process-id 0
+    #   python mc.py --coordinator 10.0.0.1:1234 --num-processes 2 --process-id 1
+    import jax
+    jax.distributed.initialize(coordinator_address=args.coordinator, num_processes=args.num_processes,
+                               process_id=args.process_id)          # before any other JAX call
+    from qpclbf_jax.sweep import monte_carlo
+    result = monte_carlo(member, jax.random.PRNGKey(0), 100_000, chunk_size=256, shard=True)
+    # result.outputs are global arrays; gather to every host before reading them as NumPy:
+    from jax.experimental import multihost_utils
+    outputs = multihost_utils.process_allgather(result.outputs, tiled=True)
+
+On SLURM or Cloud TPU, `jax.distributed.initialize()` without arguments reads the cluster's
+environment. Member keys come from `jax.random.split(key, num_members)` before sharding, so the
+members, and every summary statistic, do not depend on the number of devices or hosts.
+"""
+
+from collections.abc import Callable, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+from jaxtyping import PyTree
+
+
+def batch_mesh(devices: Sequence | None = None, axis_name: str = "batch") -> Mesh:
+    """A one-dimensional `Mesh` over `devices` (default: every device of every process)."""
+    devices = jax.devices() if devices is None else list(devices)
+    if not devices:
+        raise ValueError("batch_mesh: `devices` must not be empty.")
+    return Mesh(np.asarray(devices), (axis_name,))
+
+
+def _pad(tree, multiple):
+    size = jax.tree_util.tree_leaves(tree)[0].shape[0]
+    pad = (-size) % multiple
+    if pad == 0:
+        return tree, size
+    # Pad with copies of the first member; the padded results are dropped.
+    return jax.tree_util.tree_map(lambda a: jnp.concatenate([a, jnp.repeat(a[:1], pad, axis=0)]), tree), size
+
+
+def sharded_map(fn: Callable[[PyTree], PyTree], inputs: PyTree, *, mesh: Mesh | None = None,
+                chunk_size: int | None = None) -> PyTree:
+    """Map `fn` over the leading axis of `inputs`, split over the devices of `mesh`, in chunks on each device.
+
+    Args:
+        fn: Function of one member's inputs (a PyTree without the batch axis) to a PyTree of arrays.
+        inputs: PyTree of arrays with a common leading batch axis.
+        mesh: A one-dimensional mesh (default `batch_mesh()`: all devices).
+        chunk_size: Members vmapped together on a device (`jax.lax.map` batches); default: all of its shard.
+
+    Returns:
+        `fn`'s outputs with the leading batch axis (length of `inputs`), sharded over the mesh.
+
+    Raises:
+        ValueError: For inputs without a common leading axis, or a mesh that is not one-dimensional.
+    """
+    mesh = batch_mesh() if mesh is None else mesh
+    if len(mesh.axis_names) != 1:
+        raise ValueError(f"sharded_map: `mesh` must be one-dimensional, got axes {mesh.axis_names}.")
+    sizes = {leaf.shape[0] if leaf.ndim else None for leaf in jax.tree_util.tree_leaves(inputs)}
+    if len(sizes) != 1 or None in sizes:
+        raise ValueError(f"sharded_map: every leaf of `inputs` needs the same leading axis, got lengths {sizes}.")
+    (axis,) = mesh.axis_names
+    padded, size = _pad(inputs, mesh.size)
+    spec = PartitionSpec(axis)
+    padded = jax.device_put(padded, NamedSharding(mesh, spec))
+
+    def local(shard):
+        return jax.lax.map(fn, shard, batch_size=chunk_size) if chunk_size else jax.vmap(fn)(shard)
+
+    # check_vma=False: the closed loop's scan carries start from constants (zeros) and become
+    # per-shard values, which the varying-axes check would otherwise reject; members never communicate.
+    run = jax.jit(jax.shard_map(local, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False))
+    out = run(padded)
+    return jax.tree_util.tree_map(lambda a: a[:size], out)
