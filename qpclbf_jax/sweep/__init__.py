@@ -3,6 +3,7 @@
 from ._grid import GridResult as GridResult, grid_points as grid_points, grid_sweep as grid_sweep
 from ._monte_carlo import (
     PERCENTILES as PERCENTILES,
+    TabulatedNoise as TabulatedNoise,
     BrownianDisturbance as BrownianDisturbance,
     MonteCarloResult as MonteCarloResult,
     monte_carlo as monte_carlo,

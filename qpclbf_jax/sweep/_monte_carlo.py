@@ -13,7 +13,7 @@ from jaxtyping import Array, Float, PRNGKeyArray, PyTree
 
 from .._misc import as_float
 from ..sim._signals import AbstractDisturbance
-from ._sharding import batch_mesh, sharded_map
+from ._sharding import batch_mesh, sharded_map, single_device_runner
 
 
 class MonteCarloResult(eqx.Module):
@@ -61,8 +61,7 @@ def monte_carlo(member: Callable[[PRNGKeyArray], PyTree], key: PRNGKeyArray, num
     if shard:
         outputs = sharded_map(member, keys, mesh=batch_mesh(devices), chunk_size=chunk_size)
     else:
-        run = jax.jit(lambda k: jax.lax.map(member, k, batch_size=chunk_size) if chunk_size else jax.vmap(member)(k))
-        outputs = run(keys)
+        outputs = single_device_runner(member, chunk_size)(keys)
     return MonteCarloResult(outputs=outputs, keys=keys, num_members=num_members)
 
 
@@ -177,3 +176,40 @@ class BrownianDisturbance(AbstractDisturbance):
         start = jnp.floor(t / self.period + 1e-9) * self.period
         increment = self.brownian.evaluate(start, start + self.period)
         return self.std * increment / self.period
+
+
+class TabulatedNoise(AbstractDisturbance):
+    r"""White Gaussian noise held over periods, drawn once as a table: `GaussianNoise`'s model, cheaper to evaluate.
+
+    `GaussianNoise` draws a fresh sample (a `fold_in` and a `normal`) at every evaluation, and the
+    closed loop evaluates measurement noise at the sample and at every solver stage; for long
+    Monte Carlo runs the draws dominate the cost. This class draws all $K$ samples at once, in
+    one vectorised call, and looks them up: value on $[kT, (k+1)T)$ is `samples[k]` (the last one
+    beyond $KT$).
+
+    Attributes:
+        samples: $\sigma\,\mathcal N(0, I)$ draws, one row per period.
+        period: $T$ in s.
+    """
+
+    samples: Float[Array, "k d"]
+    period: Float[Array, ""] = eqx.field(converter=as_float)
+
+    @classmethod
+    def draw(cls, key: PRNGKeyArray, std, *, num_periods: int, period: float) -> "TabulatedNoise":
+        r"""Draw the table: `num_periods` rows of $\sigma\,\mathcal N(0, I)$.
+
+        Raises:
+            ValueError: For `num_periods < 1` or a non-positive `period`.
+        """
+        if not isinstance(num_periods, int) or num_periods < 1:
+            raise ValueError(f"TabulatedNoise.draw: `num_periods` must be an int >= 1, got {num_periods!r}.")
+        if not period > 0:
+            raise ValueError(f"TabulatedNoise.draw: `period` must be > 0, got {period!r}.")
+        std = jnp.atleast_1d(as_float(std))
+        return cls(samples=std[None] * jax.random.normal(key, (num_periods, std.shape[0]), dtype=std.dtype), period=period)
+
+    def __call__(self, t):
+        """The row of the period containing `t` (same boundary guard as `GaussianNoise`)."""
+        index = jnp.clip(jnp.floor(t / self.period + 1e-9).astype(jnp.int32), 0, self.samples.shape[0] - 1)
+        return self.samples[index]

@@ -27,6 +27,7 @@ environment. Member keys come from `jax.random.split(key, num_members)` before s
 members, and every summary statistic, do not depend on the number of devices or hosts.
 """
 
+import functools
 from collections.abc import Callable, Sequence
 
 import jax
@@ -51,6 +52,28 @@ def _pad(tree, multiple):
         return tree, size
     # Pad with copies of the first member; the padded results are dropped.
     return jax.tree_util.tree_map(lambda a: jnp.concatenate([a, jnp.repeat(a[:1], pad, axis=0)]), tree), size
+
+
+def chunked_map(fn, inputs, chunk_size):
+    """`fn` over the leading axis: `lax.map` over chunks of `chunk_size` vmapped members, or one `vmap`."""
+    return jax.lax.map(fn, inputs, batch_size=chunk_size) if chunk_size else jax.vmap(fn)(inputs)
+
+
+@functools.lru_cache(maxsize=64)
+def _sharded_runner(fn, mesh, chunk_size):
+    # Cached per (function, mesh, chunk size): a second call with the same member function reuses
+    # the compiled program instead of tracing a fresh wrapper.
+    spec = PartitionSpec(mesh.axis_names[0])
+    # check_vma=False: the closed loop's scan carries start from constants (zeros) and become
+    # per-shard values, which the varying-axes check would otherwise reject; members never communicate.
+    return jax.jit(jax.shard_map(lambda shard: chunked_map(fn, shard, chunk_size), mesh=mesh, in_specs=spec,
+                                 out_specs=spec, check_vma=False))
+
+
+@functools.lru_cache(maxsize=64)
+def single_device_runner(fn, chunk_size):
+    """The jitted `chunked_map` of `fn` (cached, so repeated calls do not recompile)."""
+    return jax.jit(lambda inputs: chunked_map(fn, inputs, chunk_size))
 
 
 def sharded_map(fn: Callable[[PyTree], PyTree], inputs: PyTree, *, mesh: Mesh | None = None,
@@ -80,11 +103,5 @@ def sharded_map(fn: Callable[[PyTree], PyTree], inputs: PyTree, *, mesh: Mesh | 
     spec = PartitionSpec(axis)
     padded = jax.device_put(padded, NamedSharding(mesh, spec))
 
-    def local(shard):
-        return jax.lax.map(fn, shard, batch_size=chunk_size) if chunk_size else jax.vmap(fn)(shard)
-
-    # check_vma=False: the closed loop's scan carries start from constants (zeros) and become
-    # per-shard values, which the varying-axes check would otherwise reject; members never communicate.
-    run = jax.jit(jax.shard_map(local, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False))
-    out = run(padded)
+    out = _sharded_runner(fn, mesh, chunk_size)(padded)
     return jax.tree_util.tree_map(lambda a: a[:size], out)

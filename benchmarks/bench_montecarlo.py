@@ -1,0 +1,128 @@
+"""Monte Carlo benchmark: 10,000 QP-ARCLF members, 30 s at 1 kHz each, on one CPU device and sharded over 4.
+
+Each member samples Δθ, Δb ~ U(−0.5, 0.5), x(0) ~ U(±0.1)², a rectangular push d ~ U(0, 2) N·m of 0.2 s
+starting at t ~ U(5, 25) s, and a measurement-noise table (σ = 1e-3, one sample per control period, `TabulatedNoise`).
+Members run in `lax.map` chunks. The single-device and the 4-device runs are separate processes
+(the device count is fixed when JAX starts) and must agree to 1e-12 on every summary statistic.
+
+    python benchmarks/bench_montecarlo.py [--quick] [--out benchmarks/results/montecarlo.json]
+"""
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+MEMBERS, T_FINAL, DT, CHUNK = 10_000, 30.0, 1e-3, 250
+
+
+def worker(members, t_final, chunk, shard):
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    import jax.numpy as jnp
+    import numpy as np
+
+    from qpclbf_jax.certificates import rapid_exponential_clf
+    from qpclbf_jax.controllers import QPARCLF
+    from qpclbf_jax.plants import InvertedPendulum
+    from qpclbf_jax.sim import RectangularPush, SinusoidReference, simulate
+    from qpclbf_jax.sweep import TabulatedNoise, monte_carlo, plot_histograms, sample_uniform, summarise
+
+    controller = QPARCLF(reference=SinusoidReference(0.5, 1.0), model=InvertedPendulum(),
+                         clf=rapid_exponential_clf(jnp.eye(2), 2.0), robust_gain=1.2, slack_weight=100.0, u_max=3.0,
+                         eta_a=1.0, eta_b=1.0, theta0=jnp.array([1.0, -1.0]))
+    box = {"delta_theta": (-0.5, 0.5), "delta_b": (-0.5, 0.5), "x1": (-0.1, 0.1), "x2": (-0.1, 0.1),
+           "push": (0.0, 2.0), "push_start": (min(5.0, t_final / 4), min(25.0, t_final / 2))}
+    steps = int(round(t_final / DT))
+
+    def member(key):
+        s = sample_uniform(key, box)
+        plant = InvertedPendulum().perturbed(s["delta_theta"], s["delta_b"])
+        push = RectangularPush(s["push"], s["push_start"], 0.2)
+        # Drawn as one table per member: GaussianNoise's per-evaluation draws would dominate the run time.
+        noise = TabulatedNoise.draw(jax.random.fold_in(key, 99), jnp.array([1e-3, 1e-3]), num_periods=steps, period=DT)
+        m = simulate(plant, controller, jnp.stack([s["x1"], s["x2"]]), t_final=t_final, dt=DT, disturbance=push,
+                     measurement_noise=noise, save_every=steps, unroll=4).metrics
+        return {"rmse": m.rmse[0], "rmse_rate": m.rmse_rate[0], "rms_u": m.rms_u[0], "peak_u": m.peak_u[0],
+                "relaxed_fraction": m.relaxed_fraction, "diverged": m.diverged.astype(float), **s}
+
+    key = jax.random.PRNGKey(2026)
+    # A dry run of a few members compiles the member function's pieces; the timed run compiles the full call.
+    start = time.perf_counter()
+    result = monte_carlo(member, key, members, chunk_size=chunk, shard=shard)
+    jax.block_until_ready(result.outputs)
+    first_s = time.perf_counter() - start
+    start = time.perf_counter()
+    result = monte_carlo(member, key, members, chunk_size=chunk, shard=shard)
+    jax.block_until_ready(result.outputs)
+    run_s = time.perf_counter() - start
+    outputs = {k: np.asarray(v) for k, v in result.outputs.items()}
+    summary = summarise(outputs)
+    out_dir = Path(os.environ.get("QPCLBF_OUT", "."))
+    png = None
+    if not shard:
+        png = str(plot_histograms(outputs, out_dir / "montecarlo_histograms.png",
+                                  names=["rmse", "rms_u", "peak_u", "delta_theta", "delta_b", "push"],
+                                  title=f"QP-ARCLF Monte Carlo, {t_final:g} s at 1 kHz"))
+    return {"devices": len(jax.devices()) if shard else 1, "members": members, "chunk_size": chunk, "t_final": t_final,
+            "sim_steps": members * steps, "first_call_s_including_compile": first_s, "run_s": run_s,
+            "sim_steps_per_s": members * steps / run_s, "summary": summary, "histograms": png}
+
+
+def main():
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--out", default=str(Path(__file__).parent / "results" / "montecarlo.json"))
+    parser.add_argument("--worker", choices=["single", "sharded"], default=None)
+    args = parser.parse_args()
+    members, t_final, chunk = (200, 2.0, 50) if args.quick else (MEMBERS, T_FINAL, CHUNK)
+    if args.worker:
+        print(json.dumps(worker(members, t_final, chunk, shard=args.worker == "sharded")))
+        return
+    root = Path(__file__).resolve().parent.parent
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    runs = {}
+    for mode, count in (("single", 1), ("sharded", 4)):
+        env = {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={count}", "QPCLBF_OUT": str(out.parent),
+               "PYTHONPATH": str(root) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+        cmd = [sys.executable, __file__, "--worker", mode] + (["--quick"] if args.quick else [])
+        proc = subprocess.run(cmd, env=env, capture_output=True, text=True, check=False)
+        if proc.returncode:
+            sys.exit(proc.stderr[-3000:])
+        runs[mode] = json.loads(proc.stdout.strip().splitlines()[-1])
+        r = runs[mode]
+        print(f"{mode} ({r['devices']} device(s)): {r['run_s']:.1f} s, {r['sim_steps_per_s']:,.0f} sim-steps/s "
+              f"(first call incl. compile {r['first_call_s_including_compile']:.1f} s)")
+    s1, s4 = runs["single"]["summary"], runs["sharded"]["summary"]
+    diff = max(abs(s1[k][q] - s4[k][q]) for k in s1 for q in s1[k])
+    speedup = runs["single"]["run_s"] / runs["sharded"]["run_s"]
+    cores = os.cpu_count() or 1
+    report = {
+        "benchmark": f"QP-ARCLF Monte Carlo: {members:,} members x {t_final:g} s at 1 kHz, lax.map chunks of {chunk}",
+        "sampled": ("Δθ, Δb ~ U(-0.5, 0.5); x(0) ~ U(±0.1)^2; push ~ U(0, 2) N·m for 0.2 s at t ~ U(5, 25) s; "
+                    "measurement-noise seed (σ = 1e-3)"),
+        "single_device": {k: v for k, v in runs["single"].items() if k != "summary"},
+        "sharded_4_devices": {k: v for k, v in runs["sharded"].items() if k != "summary"},
+        "summary": s1,
+        "sharded_vs_single_max_abs_summary_diff": diff,
+        "speedup_4_devices": speedup,
+        "scaling_efficiency_per_device": speedup / 4,
+        "scaling_efficiency_per_physical_core": speedup / min(4, cores),
+        "note": f"4 XLA CPU devices on {cores} physical cores: per-device efficiency cannot exceed {min(4, cores) / 4:.2f}",
+        "environment": {"python": platform.python_version(), "cpu_count": cores, "date": time.strftime("%Y-%m-%d"),
+                        "quick": args.quick},
+    }
+    out.write_text(json.dumps(report, indent=1))
+    print(f"summary agreement (max abs diff): {diff:.2e}; speedup {speedup:.2f}x on 4 devices "
+          f"(efficiency {speedup / 4:.2f} per device, {speedup / min(4, cores):.2f} per physical core)")
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()

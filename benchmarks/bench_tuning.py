@@ -1,0 +1,169 @@
+"""Tuning benchmarks: worst-case search against the grid maximum of the Ch.2 surface, reverse-mode
+gradient time against the forward run, and the memory of a 100 s × 1 kHz gradient with and without
+`simulate(checkpoint=True)`.
+
+    python benchmarks/bench_tuning.py [--quick] [--parts worst,ratio,memory] [--out benchmarks/results/tuning.json]
+"""
+
+import argparse
+import json
+import os
+import platform
+import time
+from pathlib import Path
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import equinox as eqx  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from qpclbf_jax.certificates import rapid_exponential_clf  # noqa: E402
+from qpclbf_jax.controllers import QPARCLF  # noqa: E402
+from qpclbf_jax.experiments import load_scenario  # noqa: E402
+from qpclbf_jax.plants import InvertedPendulum  # noqa: E402
+from qpclbf_jax.sim import SinusoidReference, simulate  # noqa: E402
+from qpclbf_jax.sweep import grid_sweep  # noqa: E402
+from qpclbf_jax.tuning import ClosedLoopCost, scenario_cell_cost, worst_case_search  # noqa: E402
+
+
+def arclf():
+    return QPARCLF(reference=SinusoidReference(0.5, 1.0), model=InvertedPendulum(),
+                   clf=rapid_exponential_clf(jnp.eye(2), 2.0), robust_gain=1.2, slack_weight=100.0, u_max=3.0,
+                   eta_a=1.0, eta_b=1.0, theta0=jnp.array([1.0, -1.0]))
+
+
+def worst_case_vs_grid(t_final, n):
+    """For each Ch.2 surface (E2.2 variants): the RMSEx grid maximum against projected gradient ascent."""
+    scenario = load_scenario("e2.2-arclf-surface")
+    out = {}
+    for variant in ("QP-ARCLF (proposed)", "QP-CLF (Kr=0)"):
+        cell = scenario_cell_cost(scenario, variant=variant, cost=ClosedLoopCost(rmse=1.0, diverged=0.0), t_final=t_final,
+                                  save_every=int(round(t_final / 1e-3)))
+        surface = lambda delta_theta, delta_b, cell=cell: cell({}, {"delta_theta": delta_theta, "delta_b": delta_b})
+        axis = jnp.linspace(-0.5, 0.5, n)
+        start = time.perf_counter()
+        grid = np.asarray(grid_sweep(surface, {"delta_theta": axis, "delta_b": axis}).outputs)
+        grid_s = time.perf_counter() - start
+        i, j = np.unravel_index(np.argmax(grid), grid.shape)
+        start = time.perf_counter()
+        found = worst_case_search(lambda p, s=surface: s(p["delta_theta"], p["delta_b"]),
+                                  {"delta_theta": (-0.5, 0.5), "delta_b": (-0.5, 0.5)}, iterations=8)
+        search_s = time.perf_counter() - start
+        out[variant] = {"grid_max": float(grid[i, j]), "grid_argmax": [float(axis[i]), float(axis[j])],
+                        "grid_simulations": int(grid.size), "grid_seconds_including_compile": grid_s,
+                        "worst_case": found.cost, "worst_case_point": found.params,
+                        "worst_case_simulations": found.num_evaluations,
+                        "worst_case_seconds_including_compile": search_s, "ratio_to_grid_max": found.cost / float(grid[i, j]),
+                        "within_2_percent": bool(found.cost >= 0.98 * float(grid[i, j]))}
+        print(f"{variant}: grid max {grid[i, j]:.5f} at {out[variant]['grid_argmax']} ({grid.size} runs); worst-case search "
+              f"{found.cost:.5f} at {found.params} ({found.num_evaluations} runs, ratio {found.cost / grid[i, j]:.4f})")
+    return {"surface": f"RMSEx over the {n}x{n} Δθ×Δb grid, {t_final} s at 1 kHz (E2.2)", "search": "3 starts x 8 iterations",
+            "results": out}
+
+
+def timed(fn, *args, repeats=2):
+    start = time.perf_counter()
+    compiled = fn.lower(*args).compile()
+    compile_s = time.perf_counter() - start
+    runs = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        jax.block_until_ready(compiled(*args))
+        runs.append(time.perf_counter() - start)
+    return compile_s, min(runs), compiled
+
+
+def gradient_ratio(t_final, n):
+    """Reverse-mode gradient of the E2.2 surface-mean cost against the forward run (QP-ARCLF), with and without checkpointing."""
+    grid = jnp.linspace(-0.5, 0.5, n)
+    dth, db = [a.reshape(-1) for a in jnp.meshgrid(grid, grid, indexing="ij")]
+    steps = int(round(t_final / 1e-3))
+    out = {}
+    for checkpoint in (False, True):
+        def surface_cost(gains, checkpoint=checkpoint):
+            controller = eqx.tree_at(lambda c: (c.clf.gamma, c.robust_gain, c.eta_a, c.eta_b), arclf(), tuple(gains))
+
+            def cell(a, b):
+                m = simulate(InvertedPendulum().perturbed(a, b), controller, jnp.zeros(2), t_final=t_final, dt=1e-3,
+                             save_every=100, checkpoint=checkpoint, unroll=4).metrics
+                return m.rmse[0] + 0.1 * m.rms_u[0]
+
+            return jnp.mean(jax.vmap(cell)(dth, db))
+
+        gains = jnp.array([2.0, 1.2, 1.0, 1.0])
+        f_compile, f_run, _ = timed(jax.jit(surface_cost), gains)
+        b_compile, b_run, _ = timed(jax.jit(jax.grad(surface_cost)), gains)
+        key = "checkpointed blocks of 100 steps" if checkpoint else "no checkpointing"
+        out[key] = {"forward_run_s": f_run, "forward_compile_s": f_compile, "gradient_run_s": b_run,
+                    "gradient_compile_s": b_compile, "ratio_gradient_to_forward": b_run / f_run}
+        print(f"gradient/forward ({key}): {b_run:.3f} s / {f_run:.3f} s = {b_run / f_run:.2f}x")
+    cost = f"mean over {n}x{n} Δθ×Δb cells of RMSEx + 0.1 RMSu, QP-ARCLF, {t_final} s at 1 kHz ({n * n * steps:,} steps)"
+    return {"cost": cost,
+            "wrt": "(gamma, K_r, eta_a, eta_b)", "results": out}
+
+
+def gradient_memory(t_final):
+    """Memory of the reverse-mode gradient of one long QP-ARCLF run: all steps stored against checkpointed blocks."""
+    steps = int(round(t_final / 1e-3))
+    out = {}
+    for checkpoint, save_every in ((False, 1000), (True, 1000)):
+        def cost(gains, checkpoint=checkpoint, save_every=save_every):
+            controller = eqx.tree_at(lambda c: (c.clf.gamma, c.robust_gain, c.eta_a, c.eta_b), arclf(), tuple(gains))
+            m = simulate(InvertedPendulum().perturbed(0.3, -0.2), controller, jnp.zeros(2), t_final=t_final, dt=1e-3,
+                         save_every=save_every, checkpoint=checkpoint).metrics
+            return m.rmse[0] + 0.1 * m.rms_u[0]
+
+        gains = jnp.array([2.0, 1.2, 1.0, 1.0])
+        start = time.perf_counter()
+        compiled = jax.jit(jax.grad(cost)).lower(gains).compile()
+        compile_s = time.perf_counter() - start
+        mem = compiled.memory_analysis()
+        record = {"save_every": save_every, "compile_s": compile_s,
+                  "temp_bytes": int(mem.temp_size_in_bytes), "argument_bytes": int(mem.argument_size_in_bytes),
+                  "output_bytes": int(mem.output_size_in_bytes)}
+        if checkpoint:  # the one that fits comfortably is also run
+            start = time.perf_counter()
+            grad = jax.block_until_ready(compiled(gains))
+            record["gradient_run_s"] = time.perf_counter() - start
+            record["gradient"] = np.asarray(grad).tolist()
+            f = jax.jit(cost).lower(gains).compile()
+            start = time.perf_counter()
+            jax.block_until_ready(f(gains))
+            record["forward_run_s"] = time.perf_counter() - start
+        key = "checkpointed (one carry per 1000-step block)" if checkpoint else "no checkpointing (every step stored)"
+        out[key] = record
+        timing = f", gradient {record['gradient_run_s']:.2f} s, forward {record['forward_run_s']:.2f} s" if checkpoint else ""
+        print(f"{key}: temp {record['temp_bytes'] / 2**20:.1f} MiB, compile {compile_s:.1f} s{timing}")
+    return {"run": f"QP-ARCLF, one run of {t_final} s at 1 kHz ({steps:,} steps), gradient wrt (gamma, K_r, eta_a, eta_b)",
+            "metric": "temp_bytes: XLA's temporary buffers of the compiled gradient (the stored residuals live there)",
+            "source": "jax.jit(jax.grad(cost)).lower(...).compile().memory_analysis()", "results": out}
+
+
+def main():
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--parts", default="worst,ratio,memory")
+    parser.add_argument("--out", default=str(Path(__file__).parent / "results" / "tuning.json"))
+    args = parser.parse_args()
+    parts = args.parts.split(",")
+    path = Path(args.out)
+    report = json.loads(path.read_text()) if path.exists() else {}
+    if "worst" in parts:
+        report["worst_case_vs_grid"] = worst_case_vs_grid(*((5.0, 5) if args.quick else (30.0, 11)))
+    if "ratio" in parts:
+        report["gradient_vs_forward"] = gradient_ratio(*((5.0, 2) if args.quick else (30.0, 3)))
+    if "memory" in parts:
+        report["long_horizon_gradient_memory"] = gradient_memory(10.0 if args.quick else 100.0)
+    report["environment"] = {"jax": jax.__version__, "device": str(jax.devices()[0]), "python": platform.python_version(),
+                             "cpu_count": os.cpu_count(), "date": time.strftime("%Y-%m-%d"), "quick": args.quick,
+                             "note": "2 shared CPU cores: timings are noisy; ratios are measured side by side in one run"}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(report, indent=1))
+    print(f"wrote {path}")
+
+
+if __name__ == "__main__":
+    main()
