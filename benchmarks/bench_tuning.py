@@ -48,19 +48,23 @@ def worst_case_vs_grid(t_final, n):
         grid = np.asarray(grid_sweep(surface, {"delta_theta": axis, "delta_b": axis}).outputs)
         grid_s = time.perf_counter() - start
         i, j = np.unravel_index(np.argmax(grid), grid.shape)
-        start = time.perf_counter()
-        found = worst_case_search(lambda p, s=surface: s(p["delta_theta"], p["delta_b"]),
-                                  {"delta_theta": (-0.5, 0.5), "delta_b": (-0.5, 0.5)}, iterations=8)
-        search_s = time.perf_counter() - start
         out[variant] = {"grid_max": float(grid[i, j]), "grid_argmax": [float(axis[i]), float(axis[j])],
                         "grid_simulations": int(grid.size), "grid_seconds_including_compile": grid_s,
-                        "worst_case": found.cost, "worst_case_point": found.params,
-                        "worst_case_simulations": found.num_evaluations,
-                        "worst_case_seconds_including_compile": search_s, "ratio_to_grid_max": found.cost / float(grid[i, j]),
-                        "within_2_percent": bool(found.cost >= 0.98 * float(grid[i, j]))}
-        print(f"{variant}: grid max {grid[i, j]:.5f} at {out[variant]['grid_argmax']} ({grid.size} runs); worst-case search "
-              f"{found.cost:.5f} at {found.params} ({found.num_evaluations} runs, ratio {found.cost / grid[i, j]:.4f})")
-    return {"surface": f"RMSEx over the {n}x{n} Δθ×Δb grid, {t_final} s at 1 kHz (E2.2)", "search": "3 starts x 8 iterations",
+                        "grid_surface": grid.tolist(), "searches": {}}
+        for label, starts in (("centre + 2 random starts", None), ("centre + 4 corners", "corners")):
+            start = time.perf_counter()
+            found = worst_case_search(lambda p, s=surface: s(p["delta_theta"], p["delta_b"]),
+                                      {"delta_theta": (-0.5, 0.5), "delta_b": (-0.5, 0.5)}, starts=starts, iterations=8)
+            ratio = found.cost / float(grid[i, j])
+            out[variant]["searches"][label] = {
+                "worst_case": found.cost, "point": found.params, "simulations": found.num_evaluations,
+                "seconds_including_compile": time.perf_counter() - start, "ratio_to_grid_max": ratio,
+                "within_2_percent": bool(ratio >= 0.98)}
+            print(f"{variant}: grid max {grid[i, j]:.5f} at {out[variant]['grid_argmax']} ({grid.size} runs); "
+                  f"search from {label}: "
+                  f"{found.cost:.5f} at {found.params} ({found.num_evaluations} runs, ratio {ratio:.4f})")
+    return {"surface": f"RMSEx over the {n}x{n} Δθ×Δb grid, {t_final} s at 1 kHz (E2.2)",
+            "search": "projected gradient ascent, 8 iterations from each start",
             "results": out}
 
 

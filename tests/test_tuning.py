@@ -199,3 +199,8 @@ def test_worst_case_search_reaches_corner_and_interior_maxima():
         worst_case_search(bump, {"a": (1.0, 0.0)})
     with pytest.raises(ValueError, match="starts"):
         worst_case_search(bump, box, starts=jnp.zeros((2, 3)))
+    # A cliff in one corner: invisible to a local ascent from the centre, found from the vertices.
+    cliff = lambda p: 0.1 * p["a"] + 0.1 * p["b"] + 100.0 * jax.nn.relu(p["a"] - 0.4) * jax.nn.relu(-0.4 - p["b"])
+    assert worst_case_search(cliff, box, starts=jnp.zeros((1, 2)), iterations=6).cost < 0.2
+    res = worst_case_search(cliff, box, starts="corners", iterations=2)
+    assert res.params == {"a": 0.5, "b": -0.5} and res.cost > 0.4 and res.num_evaluations == 5 * 3

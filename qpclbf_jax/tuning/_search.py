@@ -1,5 +1,6 @@
 """Grid search over gains (the baseline tuning is compared with) and projected-gradient worst-case search."""
 
+import itertools
 from collections.abc import Callable, Mapping
 
 import equinox as eqx
@@ -78,7 +79,7 @@ def worst_case_search(
     cost: Callable[[dict[str, Array]], Float[Array, ""]],
     box: Mapping[str, tuple[float, float]],
     *,
-    starts: Float[Array, "s d"] | None = None,
+    starts: Float[Array, "s d"] | str | None = None,
     num_random_starts: int = 2,
     key: Array | None = None,
     iterations: int = 8,
@@ -95,7 +96,9 @@ def worst_case_search(
     Args:
         cost: Uncertain parameters (name → scalar) to the cost to maximise; differentiable.
         box: Name → `(lower, upper)`.
-        starts: Explicit starting points `(s, d)`, columns in `box` order. Default: the centre plus
+        starts: Explicit starting points `(s, d)`, columns in `box` order; or `"corners"`: the centre
+            and the $2^d$ vertices of the box (for costs with cliffs, e.g. a divergence region in a
+            corner, that a local ascent from the centre cannot see). Default: the centre plus
             `num_random_starts` uniform points drawn with `key`.
         num_random_starts: Random starts added to the centre when `starts` is not given.
         key: PRNG key of the random starts (default `PRNGKey(0)`).
@@ -113,7 +116,12 @@ def worst_case_search(
     lower = jnp.asarray([float(box[n][0]) for n in names])
     upper = jnp.asarray([float(box[n][1]) for n in names])
     width = upper - lower
-    if starts is None:
+    if isinstance(starts, str):
+        if starts != "corners":
+            raise ValueError(f"worst_case_search: `starts` must be an array, None or 'corners', got {starts!r}.")
+        vertices = np.array(list(itertools.product(*[(float(box[n][0]), float(box[n][1])) for n in names])))
+        starts = jnp.concatenate([(0.5 * (lower + upper))[None], jnp.asarray(vertices, lower.dtype)])
+    elif starts is None:
         key = jax.random.PRNGKey(0) if key is None else key
         random = lower[None] + width[None] * jax.random.uniform(key, (num_random_starts, len(names)), dtype=lower.dtype)
         starts = jnp.concatenate([(0.5 * (lower + upper))[None], random])
