@@ -44,7 +44,9 @@ def rows():
                        f"(float32 {ours32.get('us_per_problem', float('nan')):.2g}) | **{ratio:.0f}×** qpax at tol 1e-10 "
                        f"({tight.get('us_per_problem', float('nan')):.3g} µs); ElastiQP {elastic.get('us_per_problem', float('nan')):.3g} µs; "
                        f"cvxpy+OSQP loop {loop.get('us_per_problem', float('nan')):,.0f} µs | {qp['device']}, {qp['cpu_count']} cores |")
-    return out
+    from tuning_rows import rows as tuning_rows  # the same folder: tuning, worst case, memory, Monte Carlo
+
+    return out + tuning_rows()
 
 
 def main():

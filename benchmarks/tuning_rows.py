@@ -1,0 +1,52 @@
+"""README benchmark rows for tuning, worst-case search, gradient memory and Monte Carlo (read from the JSON results)."""
+
+import json
+from pathlib import Path
+
+RESULTS = Path(__file__).resolve().parent / "results"
+
+
+def _load(path):
+    return json.loads(path.read_text()) if path.exists() else None
+
+
+def rows():
+    out = []
+    for path in sorted((RESULTS / "tuning").glob("*_tuning.json")):
+        d = _load(path)
+        c = d["comparison"]
+        verdict = "beats" if c["tuned_beats_grid"] else "does **not** beat"
+        out.append(f"| gradient tuning `{d['scenario']}`, {d['variant']}, {' × '.join(c['tuned_gains'])} | "
+                   f"J = {c['tuned_cost']:.4g} tuned vs {c['grid_best_cost']:.4g} best grid point, "
+                   f"{c['closed_loop_runs']['tuning']} runs each | {verdict} the grid "
+                   f"({100 * c['relative_improvement_over_grid']:+.1f} %) | {d['environment']['device']} |")
+    tuning = _load(RESULTS / "tuning.json")
+    if tuning and "worst_case_vs_grid" in tuning:
+        w = tuning["worst_case_vs_grid"]
+        for variant, r in w["results"].items():
+            searches = r.get("searches") or {"3 starts": {"worst_case": r["worst_case"], "simulations": r["worst_case_simulations"],
+                                                           "ratio_to_grid_max": r["ratio_to_grid_max"]}}
+            found = "; ".join(f"{label}: {s['ratio_to_grid_max']:.3f}× in {s['simulations']} runs" for label, s in searches.items())
+            out.append(f"| worst-case search, {variant}, {w['surface']} | grid max {r['grid_max']:.4g} "
+                       f"({r['grid_simulations']} runs) | {found} | {tuning['environment']['device']} |")
+    if tuning and "long_horizon_gradient_memory" in tuning:
+        m = tuning["long_horizon_gradient_memory"]
+        res = list(m["results"].values())
+        ck = res[1]
+        out.append(f"| reverse-mode gradient memory, {m['run']} | temporaries {res[0]['temp_bytes'] / 2**20:.1f} MiB "
+                   f"without checkpointing, {ck['temp_bytes'] / 2**20:.1f} MiB with `checkpoint=True` | gradient "
+                   f"{ck['gradient_run_s']:.1f} s = {ck['gradient_run_s'] / ck['forward_run_s']:.1f}× the forward run | "
+                   f"{tuning['environment']['device']} |")
+    if tuning and "gradient_vs_forward" in tuning:
+        g = tuning["gradient_vs_forward"]
+        ratios = ", ".join(f"{k}: {v['ratio_gradient_to_forward']:.1f}×" for k, v in g["results"].items())
+        out.append(f"| reverse-mode gradient vs forward, {g['cost']} | {ratios} | target ≤ 5× | {tuning['environment']['device']} |")
+    mc = _load(RESULTS / "montecarlo.json")
+    if mc:
+        s, p = mc["single_device"], mc["sharded_4_devices"]
+        out.append(f"| {mc['benchmark']} | 1 device: run {s['run_s']:.0f} s, {s['sim_steps_per_s'] / 1e6:.2f} M sim-steps/s; "
+                   f"4 devices: {p['run_s']:.0f} s, {p['sim_steps_per_s'] / 1e6:.2f} M sim-steps/s | "
+                   f"**{mc['speedup_4_devices']:.2f}×** on 4 devices (efficiency {mc['scaling_efficiency_per_device']:.2f} per device, "
+                   f"{mc['scaling_efficiency_per_physical_core']:.2f} per core); summaries equal to "
+                   f"{mc['sharded_vs_single_max_abs_summary_diff']:.0e} | cpu, {mc['environment']['cpu_count']} cores |")
+    return out
