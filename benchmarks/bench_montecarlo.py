@@ -51,17 +51,31 @@ def worker(members, t_final, chunk, shard):
         return {"rmse": m.rmse[0], "rmse_rate": m.rmse_rate[0], "rms_u": m.rms_u[0], "peak_u": m.peak_u[0],
                 "relaxed_fraction": m.relaxed_fraction, "diverged": m.diverged.astype(float), **s}
 
-    key = jax.random.PRNGKey(2026)
-    # A dry run of a few members compiles the member function's pieces; the timed run compiles the full call.
+    keys = jax.random.split(jax.random.PRNGKey(2026), members)  # what monte_carlo(member, PRNGKey(2026), members) uses
+    # Compiled ahead of time and run once, so the run time excludes compilation (the same cached runners
+    # as `monte_carlo`; 10,000 members divide evenly over 4 devices, so no padding).
     start = time.perf_counter()
-    result = monte_carlo(member, key, members, chunk_size=chunk, shard=shard)
-    jax.block_until_ready(result.outputs)
-    first_s = time.perf_counter() - start
+    if shard:
+        from jax.sharding import NamedSharding, PartitionSpec
+
+        from qpclbf_jax.sweep import batch_mesh
+        from qpclbf_jax.sweep._sharding import _sharded_runner
+
+        mesh = batch_mesh()
+        keys = jax.device_put(keys, NamedSharding(mesh, PartitionSpec("batch")))
+        compiled = _sharded_runner(member, mesh, chunk).lower(keys).compile()
+    else:
+        from qpclbf_jax.sweep._sharding import single_device_runner
+
+        compiled = single_device_runner(member, chunk).lower(keys).compile()
+    compile_s = time.perf_counter() - start
     start = time.perf_counter()
-    result = monte_carlo(member, key, members, chunk_size=chunk, shard=shard)
-    jax.block_until_ready(result.outputs)
+    outputs = jax.block_until_ready(compiled(keys))
     run_s = time.perf_counter() - start
-    outputs = {k: np.asarray(v) for k, v in result.outputs.items()}
+    if members <= 1000:  # the public entry point gives the same members (checked at small sizes only: it recompiles)
+        again = monte_carlo(member, jax.random.PRNGKey(2026), members, chunk_size=chunk, shard=shard).outputs
+        assert all(np.array_equal(np.asarray(again[k]), np.asarray(outputs[k])) for k in outputs)
+    outputs = {k: np.asarray(v) for k, v in outputs.items()}
     summary = summarise(outputs)
     out_dir = Path(os.environ.get("QPCLBF_OUT", "."))
     png = None
@@ -70,7 +84,7 @@ def worker(members, t_final, chunk, shard):
                                   names=["rmse", "rms_u", "peak_u", "delta_theta", "delta_b", "push"],
                                   title=f"QP-ARCLF Monte Carlo, {t_final:g} s at 1 kHz"))
     return {"devices": len(jax.devices()) if shard else 1, "members": members, "chunk_size": chunk, "t_final": t_final,
-            "sim_steps": members * steps, "first_call_s_including_compile": first_s, "run_s": run_s,
+            "sim_steps": members * steps, "compile_s": compile_s, "run_s": run_s,
             "sim_steps_per_s": members * steps / run_s, "summary": summary, "histograms": png}
 
 
@@ -98,7 +112,7 @@ def main():
         runs[mode] = json.loads(proc.stdout.strip().splitlines()[-1])
         r = runs[mode]
         print(f"{mode} ({r['devices']} device(s)): {r['run_s']:.1f} s, {r['sim_steps_per_s']:,.0f} sim-steps/s "
-              f"(first call incl. compile {r['first_call_s_including_compile']:.1f} s)")
+              f"(compile {r['compile_s']:.1f} s)")
     s1, s4 = runs["single"]["summary"], runs["sharded"]["summary"]
     diff = max(abs(s1[k][q] - s4[k][q]) for k in s1 for q in s1[k])
     speedup = runs["single"]["run_s"] / runs["sharded"]["run_s"]
