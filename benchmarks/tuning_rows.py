@@ -24,9 +24,10 @@ def rows():
     if tuning and "worst_case_vs_grid" in tuning:
         w = tuning["worst_case_vs_grid"]
         for variant, r in w["results"].items():
-            searches = r.get("searches") or {"3 starts": {"worst_case": r["worst_case"], "simulations": r["worst_case_simulations"],
+            searches = r.get("searches") or {"3 starts": {"simulations": r["worst_case_simulations"],
                                                            "ratio_to_grid_max": r["ratio_to_grid_max"]}}
-            found = "; ".join(f"{label}: {s['ratio_to_grid_max']:.3f}× in {s['simulations']} runs" for label, s in searches.items())
+            found = "; ".join(f"{label}: {s['ratio_to_grid_max']:.3f}× in {s['simulations']} runs"
+                              for label, s in searches.items())
             out.append(f"| worst-case search, {variant}, {w['surface']} | grid max {r['grid_max']:.4g} "
                        f"({r['grid_simulations']} runs) | {found} | {tuning['environment']['device']} |")
     if tuning and "long_horizon_gradient_memory" in tuning:
@@ -40,13 +41,15 @@ def rows():
     if tuning and "gradient_vs_forward" in tuning:
         g = tuning["gradient_vs_forward"]
         ratios = ", ".join(f"{k}: {v['ratio_gradient_to_forward']:.1f}×" for k, v in g["results"].items())
-        out.append(f"| reverse-mode gradient vs forward, {g['cost']} | {ratios} | target ≤ 5× | {tuning['environment']['device']} |")
+        device = tuning["environment"]["device"]
+        out.append(f"| reverse-mode gradient vs forward, {g['cost']} | {ratios} | target ≤ 5× | {device} |")
     mc = _load(RESULTS / "montecarlo.json")
     if mc:
         s, p = mc["single_device"], mc["sharded_4_devices"]
         out.append(f"| {mc['benchmark']} | 1 device: run {s['run_s']:.0f} s, {s['sim_steps_per_s'] / 1e6:.2f} M sim-steps/s; "
                    f"4 devices: {p['run_s']:.0f} s, {p['sim_steps_per_s'] / 1e6:.2f} M sim-steps/s | "
-                   f"**{mc['speedup_4_devices']:.2f}×** on 4 devices (efficiency {mc['scaling_efficiency_per_device']:.2f} per device, "
+                   f"**{mc['speedup_4_devices']:.2f}×** on 4 devices "
+                   f"(efficiency {mc['scaling_efficiency_per_device']:.2f} per device, "
                    f"{mc['scaling_efficiency_per_physical_core']:.2f} per core); summaries equal to "
                    f"{mc['sharded_vs_single_max_abs_summary_diff']:.0e} | cpu, {mc['environment']['cpu_count']} cores |")
     return out

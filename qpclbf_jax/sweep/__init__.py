@@ -1,11 +1,11 @@
-"""Vectorised sweeps: grids of closed-loop runs as one `jax.vmap`, and their plots."""
+"""Vectorised sweeps: grids of closed-loop runs as one `jax.vmap`, seeded Monte Carlo in chunks, sharding over devices, plots."""
 
 from ._grid import GridResult as GridResult, grid_points as grid_points, grid_sweep as grid_sweep
 from ._monte_carlo import (
     PERCENTILES as PERCENTILES,
-    TabulatedNoise as TabulatedNoise,
     BrownianDisturbance as BrownianDisturbance,
     MonteCarloResult as MonteCarloResult,
+    TabulatedNoise as TabulatedNoise,
     monte_carlo as monte_carlo,
     plot_histograms as plot_histograms,
     sample_uniform as sample_uniform,
