@@ -80,9 +80,9 @@ def worker(members, t_final, chunk, shard):
     out_dir = Path(os.environ.get("QPCLBF_OUT", "."))
     png = None
     if not shard:
-        png = str(plot_histograms(outputs, out_dir / "montecarlo_histograms.png",
+        png = (plot_histograms(outputs, out_dir / "montecarlo_histograms.png",
                                   names=["rmse", "rms_u", "peak_u", "delta_theta", "delta_b", "push"],
-                                  title=f"QP-ARCLF Monte Carlo, {t_final:g} s at 1 kHz"))
+                                  title=f"QP-ARCLF Monte Carlo, {t_final:g} s at 1 kHz")).name
     return {"devices": len(jax.devices()) if shard else 1, "members": members, "chunk_size": chunk, "t_final": t_final,
             "sim_steps": members * steps, "compile_s": compile_s, "run_s": run_s,
             "sim_steps_per_s": members * steps / run_s, "summary": summary, "histograms": png}
