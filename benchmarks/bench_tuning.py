@@ -98,8 +98,8 @@ def gradient_ratio(t_final, n):
             return jnp.mean(jax.vmap(cell)(dth, db))
 
         gains = jnp.array([2.0, 1.2, 1.0, 1.0])
-        f_compile, f_run, _ = timed(jax.jit(surface_cost), gains)
-        b_compile, b_run, _ = timed(jax.jit(jax.grad(surface_cost)), gains)
+        f_compile, f_run, _ = timed(jax.jit(surface_cost), gains, repeats=3)
+        b_compile, b_run, _ = timed(jax.jit(jax.grad(surface_cost)), gains, repeats=3)
         key = "checkpointed blocks of 100 steps" if checkpoint else "no checkpointing"
         out[key] = {"forward_run_s": f_run, "forward_compile_s": f_compile, "gradient_run_s": b_run,
                     "gradient_compile_s": b_compile, "ratio_gradient_to_forward": b_run / f_run}
