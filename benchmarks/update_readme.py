@@ -74,7 +74,16 @@ def rows():
             out.append(f"| Ch.5 FCL QP-CLBF Case 3 sweep, {r['members']:,} members, {ch5['t_final']:g} s at {1 / ch5['dt']:g} Hz | "
                        f"run {r['run_s']:.2f} s (compile {r['compile_s']:.1f} s), {r['sim_steps_per_s'] / 1e6:.2f} M sim-steps/s | — | "
                        f"{ch5['device']} |")
-    known = {"sweep.json", "arclf_surface.json", "ch3_sweep.json", "ch5_sweep.json", "qp.json", "qp_quick.json"}
+    ch4 = _load("ch4_sweep.json")
+    if ch4 and not ch4.get("quick"):
+        for label, r in ch4.get("rows", {}).items():
+            ratio = (f"**{r['ratio_vs_numpy']:.0f}×** the NumPy per-step loop of the same controller "
+                     f"({r['ratio_vs_numpy_including_compile']:.0f}× incl. compile)") if "ratio_vs_numpy" in r else \
+                "— (no NumPy loop of this controller)"
+            out.append(f"| Ch.4 sweep, {label}, {r['members']} members, {ch4['t_final']:g} s at {1 / ch4['dt']:g} Hz | "
+                       f"run {r['run_s']:.2f} s (compile {r['compile_s']:.1f} s), {r['sim_steps_per_s'] / 1e6:.2f} M sim-steps/s | "
+                       f"{ratio} | {ch4['device']}, {ch4['cpu_count']} cores |")
+    known = {"sweep.json", "arclf_surface.json", "ch3_sweep.json", "ch4_sweep.json", "ch5_sweep.json", "qp.json", "qp_quick.json"}
     for path in sorted(RESULTS.glob("*.json")):  # benchmarks added later: a generic row from their own fields
         if path.name in known or "quick" in path.stem:
             continue
