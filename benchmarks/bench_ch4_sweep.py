@@ -1,14 +1,17 @@
 """Chapter 4 sweep benchmark: flexible joint, disturbance scale x parameter error (>= 100 members, 20 s), both controllers,
-one vmapped call each; compile and run timed apart; ratio to a NumPy per-step loop of the baseline QP-CLBF/FL, measured in
-the same run on a subset and extrapolated.
+one vmapped call each; compile and run timed apart; ratio of each to a NumPy per-step loop of the same controller, measured
+in the same run on a subset and extrapolated.
 
     python benchmarks/bench_ch4_sweep.py [--quick] [--t-final 20] [--grid 10] [--out FILE.json]
 
-The NumPy loop is the baseline only: the proposed controller's virtual-input derivatives are nested forward-mode JVPs of
-order 2n-1, which have no hand-written NumPy counterpart here (see the report).
+NumPy loops: the baseline QP-CLBF/FL with the spec §12 closed forms (`numpy_baseline` below), and the proposed controller with
+networks off (`_numpy_ch4.numpy_proposed`), whose virtual-input derivatives, nested forward-mode JVPs in JAX, are derived
+symbolically with sympy at import and lambdified into NumPy functions (tests/test_ch4_numpy_reference.py checks it against
+`simulate`).
 """
 
 import argparse
+import functools
 import itertools
 import json
 import platform
@@ -26,6 +29,8 @@ from qpclbf_jax.experiments._build import build_controller, build_plant, build_r
 from qpclbf_jax.experiments._ch4 import ScaledDisturbance, table_metrics  # noqa: E402
 from qpclbf_jax.experiments._schema import load_scenario  # noqa: E402
 from qpclbf_jax.sim import SinusoidDisturbance, simulate  # noqa: E402
+
+from _numpy_ch4 import flexible_joint_parameters, numpy_proposed, parameters_of  # noqa: E402  (benchmarks/, the script's folder)
 
 
 def make_sweep(controller, plant, t_final, dt):
@@ -170,30 +175,38 @@ def main():
             f"{variant['label']:>28}: {de.size} members x {steps} steps: compile {compile_s:6.1f} s, run {run_s:7.2f} s, "
             f"{de.size * steps / run_s:12,.0f} steps/s"
         )
+        # NumPy per-step loop of the same controller, in this run: a subset of members over a shorter horizon.
+        common = dict(t_final=args.numpy_t_final, dt=args.dt)
         if variant["type"] == "qp_clbf_fl":
-            # NumPy per-step loop of the same controller, in this run: a subset of members over a shorter horizon.
-            np_members = [(0.4, 1.0), (0.0, 0.0), (0.9, 2.25)][: args.numpy_members]
-            t0 = time.perf_counter()
-            for delta, scale in np_members:
-                numpy_baseline(
-                    delta, scale, args.numpy_t_final, args.dt, np.asarray(ctrl.clf.P_gamma), float(ctrl.clf.decay_rate)
-                )
-            np_s = time.perf_counter() - t0
-            np_steps = len(np_members) * round(args.numpy_t_final / args.dt)
-            np_rate = np_steps / np_s
-            rows[variant["label"]].update(
-                numpy_steps_measured=np_steps,
-                numpy_seconds=np_s,
-                numpy_steps_per_s=np_rate,
-                numpy_extrapolated_s=de.size * steps / np_rate,
-                ratio_vs_numpy=(de.size * steps / np_rate) / run_s,
-                ratio_vs_numpy_including_compile=(de.size * steps / np_rate) / (run_s + compile_s),
+            numpy_loop = functools.partial(
+                numpy_baseline, **common, P_eps=np.asarray(ctrl.clf.P_gamma), decay=float(ctrl.clf.decay_rate)
             )
-            print(
-                f"{'NumPy per-step loop':>28}: {np_rate:,.0f} steps/s -> extrapolated {de.size * steps / np_rate:,.0f} s; "
-                f"ratio {rows[variant['label']]['ratio_vs_numpy']:.0f}x (run), "
-                f"{rows[variant['label']]['ratio_vs_numpy_including_compile']:.0f}x (with compile)"
+        elif variant["type"] == "backstepping_tvr_qp":
+            numpy_loop = functools.partial(
+                numpy_proposed, **common, plant=flexible_joint_parameters(plant), params=parameters_of(ctrl)
             )
+        else:
+            continue
+        np_members = [(0.4, 1.0), (0.0, 0.0), (0.9, 2.25)][: args.numpy_members]
+        t0 = time.perf_counter()
+        for delta, scale in np_members:
+            numpy_loop(delta, scale)
+        np_s = time.perf_counter() - t0
+        np_steps = len(np_members) * round(args.numpy_t_final / args.dt)
+        np_rate = np_steps / np_s
+        row = rows[variant["label"]]
+        row.update(
+            numpy_steps_measured=np_steps,
+            numpy_seconds=np_s,
+            numpy_steps_per_s=np_rate,
+            numpy_extrapolated_s=de.size * steps / np_rate,
+            ratio_vs_numpy=(de.size * steps / np_rate) / run_s,
+            ratio_vs_numpy_including_compile=(de.size * steps / np_rate) / (run_s + compile_s),
+        )
+        print(
+            f"{'NumPy per-step loop':>28}: {np_rate:,.0f} steps/s -> extrapolated {de.size * steps / np_rate:,.0f} s; "
+            f"ratio {row['ratio_vs_numpy']:.0f}x (run), {row['ratio_vs_numpy_including_compile']:.0f}x (with compile)"
+        )
     info = {
         "device": str(jax.devices()[0]),
         "cpu_count": __import__("os").cpu_count(),
@@ -203,8 +216,10 @@ def main():
         "t_final": t_final,
         "dt": args.dt,
         "grid": grid,
-        "note": "disturbance without the noise term (the NumPy loop cannot reproduce JAX's PRNG); "
-        "machine shared with 2 other jobs",
+        "quick": args.quick,
+        "note": "disturbance without the noise term (the NumPy loops cannot reproduce JAX's PRNG); each row's ratio is to a "
+        "NumPy per-step loop of that controller (the proposed one with networks off: sympy-derived virtual-input "
+        "derivatives, QP by active-set enumeration), timed on a subset and extrapolated; machine shared with 2 other jobs",
         "rows": rows,
     }
     print(json.dumps({k: v for k, v in info.items() if k != "rows"}))
