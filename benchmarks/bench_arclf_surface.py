@@ -9,6 +9,7 @@ the surface-mean cost RMSEx + 0.1·RMSu with respect to (γ, K_r, η_a, η_b) ag
 """
 
 import argparse
+import functools
 import json
 import os
 import platform
@@ -33,7 +34,11 @@ from qpclbf_jax.sim import SinusoidReference, simulate  # noqa: E402
 from qpclbf_jax.testing import numpy_arclf_loop  # noqa: E402
 
 
-UNROLL = 4  # simulate(unroll=4): inner-scan unrolling, identical results, fewer loop iterations
+# simulate(unroll=1): unrolling the inner scan makes this closed loop slower on CPU, forward and
+# (twice as much) reverse; measured 2026-12-15 (unroll 4: 37.6 ms, 1: 32.2 ms per simulated second).
+UNROLL = 1
+SAVE_EVERY = None  # None: 100 saved samples per run (metrics use every sample either way)
+GRADIENT_CHECKPOINT = "step"  # simulate(checkpoint="step"): the fastest reverse mode on CPU (see its docstring)
 
 
 def build(t_final, dt, n):
@@ -43,18 +48,45 @@ def build(t_final, dt, n):
                    robust_gain=1.2, slack_weight=100.0, u_max=3.0, eta_a=1.0, eta_b=1.0, theta0=jnp.array([1.0, -1.0]))
     steps = int(round(t_final / dt))
 
-    def surface_cost(gains, dth, db, checkpoint=False):
+    def cell_costs(gains, dth, db, checkpoint=False):
         controller = eqx.tree_at(lambda c: (c.clf.gamma, c.robust_gain, c.eta_a, c.eta_b), base, tuple(gains))
 
         def cell(a, b):
             m = simulate(InvertedPendulum().perturbed(a, b), controller, jnp.zeros(2), t_final=t_final, dt=dt,
-                         save_every=steps // 100 if steps % 100 == 0 else 1, checkpoint=checkpoint, unroll=UNROLL).metrics
+                         save_every=SAVE_EVERY or (steps // 100 if steps % 100 == 0 else 1), checkpoint=checkpoint, unroll=UNROLL).metrics
             return m.rmse[0] + 0.1 * m.rms_u[0]
 
-        # The mean over the n*n cells only: a sharded batch is padded to a multiple of the device count.
-        return jnp.mean(jax.vmap(cell)(dth, db)[: n * n])
+        return jax.vmap(cell)(dth, db)
 
+    def surface_cost(gains, dth, db, checkpoint=False):
+        return jnp.mean(cell_costs(gains, dth, db, checkpoint))
+
+    surface_cost.cell_costs = cell_costs
     return surface_cost, (dth, db)
+
+
+def sharded_surface_cost(surface_cost, n_cells):
+    """The surface mean with the cells split over every local device by `jax.shard_map`.
+
+    Each device sums its own cells and one `psum` combines them, so reverse mode accumulates the
+    gains' cotangent per device and communicates once; jit's automatic partitioning of the same
+    program instead all-reduces the replicated gains' cotangent inside the backward loop, every step.
+    Padding cells (to a multiple of the device count) get weight 0.
+    """
+    from jax.sharding import Mesh, PartitionSpec
+
+    mesh = Mesh(np.array(jax.devices()), ("batch",))
+
+    def local(gains, dth, db, weight, checkpoint):
+        return jax.lax.psum(jnp.sum(weight * surface_cost.cell_costs(gains, dth, db, checkpoint)), "batch")
+
+    def cost(gains, dth, db, weight, checkpoint=False):
+        total = jax.shard_map(functools.partial(local, checkpoint=checkpoint), mesh=mesh,
+                              in_specs=(PartitionSpec(), PartitionSpec("batch"), PartitionSpec("batch"), PartitionSpec("batch")),
+                              out_specs=PartitionSpec(), check_vma=False)(gains, dth, db, weight)
+        return total / n_cells
+
+    return cost
 
 
 def shard_batch(*arrays):
@@ -79,6 +111,25 @@ def timed(fn, *args, repeats):
     return compile_s, min(runs)
 
 
+def timed_side_by_side(fns, args, rounds=4):
+    """Compile each of `fns` on `args`, then run them in turn `rounds` times; best run of each.
+
+    Interleaving makes a ratio between them robust to the slow drifts of a shared machine.
+    """
+    compiled, compile_s = {}, {}
+    for name, fn in fns.items():
+        start = time.perf_counter()
+        compiled[name] = fn.lower(*args).compile()
+        compile_s[name] = time.perf_counter() - start
+    best = {name: float("inf") for name in fns}
+    for _ in range(rounds):
+        for name, fn in compiled.items():
+            start = time.perf_counter()
+            jax.block_until_ready(fn(*args))
+            best[name] = min(best[name], time.perf_counter() - start)
+    return compile_s, best
+
+
 def main():
     parser = argparse.ArgumentParser()
     parser.add_argument("--quick", action="store_true")
@@ -97,32 +148,42 @@ def main():
     surface_cost, (dth, db) = build(t_final, dt, n)
     gains = jnp.array([2.0, 1.2, 1.0, 1.0])
     forward = jax.jit(surface_cost)
-    backward = jax.jit(jax.grad(surface_cost))
-    f_compile, f_run = timed(forward, gains, dth, db, repeats=2)
-    b_compile, b_run = timed(backward, gains, dth, db, repeats=2)
+    backward = jax.jit(jax.grad(lambda g, a, b: surface_cost(g, a, b, checkpoint=GRADIENT_CHECKPOINT)))
     # Forward-mode alternative for few parameters: 4 tangents in one vmapped pass (same gradient).
     forward_mode = jax.jit(jax.jacfwd(surface_cost))
-    j_compile, j_run = timed(forward_mode, gains, dth, db, repeats=2)
+    compile_s, run_s = timed_side_by_side({"forward": forward, "reverse": backward, "forward_mode": forward_mode},
+                                          (gains, dth, db))
+    f_compile, f_run = compile_s["forward"], run_s["forward"]
+    b_compile, b_run = compile_s["reverse"], run_s["reverse"]
+    j_compile, j_run = compile_s["forward_mode"], run_s["forward_mode"]
     grad_agreement = float(jnp.max(jnp.abs(forward_mode(gains, dth, db) - backward(gains, dth, db))))
     sharded = {}
     if len(jax.devices()) > 1:
-        sdth, sdb = shard_batch(dth, db)
-        s_compile, s_run = timed(forward, gains, sdth, sdb, repeats=2)
-        sb_compile, sb_run = timed(backward, gains, sdth, sdb, repeats=2)
-        sharded = {"devices": len(jax.devices()), "compile_s": s_compile, "run_s": s_run, "sim_steps_per_s": steps / s_run,
-                   "speedup_vs_numpy_loop": numpy_full_s / s_run,
-                   "max_abs_cost_diff_vs_single": float(abs(forward(gains, sdth, sdb) - forward(gains, dth, db))),
-                   "reverse_mode_gradient": {"compile_s": sb_compile, "run_s": sb_run, "ratio_to_forward": sb_run / s_run},
-                   "note": "the 121 cells split over one XLA CPU device per core (padded to a multiple); the NumPy loop is single-threaded"}
+        sdth, sdb, sweight = shard_batch(dth, db, jnp.ones_like(dth))
+        sweight = jax.device_put(jnp.where(jnp.arange(sweight.shape[0]) < n * n, sweight, 0.0), sweight.sharding)
+        sharded_cost = sharded_surface_cost(surface_cost, n * n)
+        s_forward = jax.jit(sharded_cost)
+        s_backward = jax.jit(jax.grad(lambda g, a, b, w: sharded_cost(g, a, b, w, checkpoint=GRADIENT_CHECKPOINT)))
+        s_compile, s_run = timed_side_by_side({"forward": s_forward, "reverse": s_backward}, (gains, sdth, sdb, sweight))
+        sharded = {"devices": len(jax.devices()), "compile_s": s_compile["forward"], "run_s": s_run["forward"],
+                   "sim_steps_per_s": steps / s_run["forward"], "speedup_vs_numpy_loop": numpy_full_s / s_run["forward"],
+                   "max_abs_cost_diff_vs_single": float(abs(s_forward(gains, sdth, sdb, sweight) - forward(gains, dth, db))),
+                   "max_abs_gradient_diff_vs_single": float(jnp.max(jnp.abs(s_backward(gains, sdth, sdb, sweight) - backward(gains, dth, db)))),
+                   "reverse_mode_gradient": {"compile_s": s_compile["reverse"], "run_s": s_run["reverse"],
+                                             "ratio_to_forward": s_run["reverse"] / s_run["forward"],
+                                             "checkpoint": GRADIENT_CHECKPOINT},
+                   "note": "the 121 cells split over one XLA CPU device per core by jax.shard_map (padded to a multiple, weight 0); the NumPy loop is single-threaded"}
     report = {
         "benchmark": "QP-ARCLF Δθ×Δb surface (difference targets, K_r = 1.2, θ̂(0) = θ_nom)",
-        "grid": f"{n}x{n}", "t_final": t_final, "dt": dt, "sim_steps": steps, "dtype": "float64",
+        "grid": f"{n}x{n}", "t_final": t_final, "dt": dt, "sim_steps": steps, "dtype": "float64", "unroll": UNROLL,
         "jax_forward": {"compile_s": f_compile, "run_s": f_run, "sim_steps_per_s": steps / f_run},
         "numpy_per_step_loop": {"us_per_step": numpy_us, "extrapolated_full_surface_s": numpy_full_s,
                                 "note": f"timed on {picks} cells x {subset_s} s, extrapolated linearly"},
         "speedup_vs_numpy_loop": numpy_full_s / f_run,
         "reverse_mode_gradient": {"compile_s": b_compile, "run_s": b_run, "ratio_to_forward": b_run / f_run,
-                                  "wrt": "(gamma, K_r, eta_a, eta_b) of the surface-mean RMSEx + 0.1 RMSu"},
+                                  "wrt": "(gamma, K_r, eta_a, eta_b) of the surface-mean RMSEx + 0.1 RMSu",
+                                  "checkpoint": GRADIENT_CHECKPOINT,
+                                  "timing": "forward, reverse and forward-mode runs interleaved, best of 4 each"},
         "forward_mode_gradient": {"compile_s": j_compile, "run_s": j_run, "ratio_to_forward": j_run / f_run,
                                   "max_abs_diff_vs_reverse": grad_agreement,
                                   "note": "jax.jacfwd: 4 tangents carried through one pass; the cheaper choice for a few gains"},

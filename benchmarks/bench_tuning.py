@@ -6,6 +6,7 @@ gradient time against the forward run, and the memory of a 100 s × 1 kHz gradie
 """
 
 import argparse
+import functools
 import json
 import os
 import platform
@@ -81,39 +82,57 @@ def timed(fn, *args, repeats=2):
 
 
 def gradient_ratio(t_final, n):
-    """Reverse-mode gradient of the E2.2 surface-mean cost against the forward run (QP-ARCLF), with and without checkpointing."""
+    """Reverse-mode gradient of the E2.2 surface-mean cost against the forward run (QP-ARCLF), per checkpoint mode.
+
+    The forward run and the gradients are compiled first, then run in turn (best of 4 each), so the ratios are
+    side by side in time as well as in one process.
+    """
     grid = jnp.linspace(-0.5, 0.5, n)
     dth, db = [a.reshape(-1) for a in jnp.meshgrid(grid, grid, indexing="ij")]
     steps = int(round(t_final / 1e-3))
+
+    def surface_cost(gains, checkpoint=False):
+        controller = eqx.tree_at(lambda c: (c.clf.gamma, c.robust_gain, c.eta_a, c.eta_b), arclf(), tuple(gains))
+
+        def cell(a, b):
+            # unroll=1 (the default): unrolling the inner scan makes this loop's reverse mode about 2x slower on CPU.
+            m = simulate(InvertedPendulum().perturbed(a, b), controller, jnp.zeros(2), t_final=t_final, dt=1e-3,
+                         save_every=100, checkpoint=checkpoint).metrics
+            return m.rmse[0] + 0.1 * m.rms_u[0]
+
+        return jnp.mean(jax.vmap(cell)(dth, db))
+
+    gains = jnp.array([2.0, 1.2, 1.0, 1.0])
+    modes = {"no checkpointing": False, "checkpointed blocks of 100 steps": "block", "checkpointed steps": "step"}
+    fns = {"forward": jax.jit(surface_cost)}
+    fns.update({key: jax.jit(jax.grad(functools.partial(surface_cost, checkpoint=mode))) for key, mode in modes.items()})
+    compiled, compile_s = {}, {}
+    for name, fn in fns.items():
+        start = time.perf_counter()
+        compiled[name] = fn.lower(gains).compile()
+        compile_s[name] = time.perf_counter() - start
+    best = {name: float("inf") for name in fns}
+    for _ in range(4):
+        for name, fn in compiled.items():
+            start = time.perf_counter()
+            jax.block_until_ready(fn(gains))
+            best[name] = min(best[name], time.perf_counter() - start)
     out = {}
-    for checkpoint in (False, True):
-        def surface_cost(gains, checkpoint=checkpoint):
-            controller = eqx.tree_at(lambda c: (c.clf.gamma, c.robust_gain, c.eta_a, c.eta_b), arclf(), tuple(gains))
-
-            def cell(a, b):
-                m = simulate(InvertedPendulum().perturbed(a, b), controller, jnp.zeros(2), t_final=t_final, dt=1e-3,
-                             save_every=100, checkpoint=checkpoint, unroll=4).metrics
-                return m.rmse[0] + 0.1 * m.rms_u[0]
-
-            return jnp.mean(jax.vmap(cell)(dth, db))
-
-        gains = jnp.array([2.0, 1.2, 1.0, 1.0])
-        f_compile, f_run, _ = timed(jax.jit(surface_cost), gains, repeats=3)
-        b_compile, b_run, _ = timed(jax.jit(jax.grad(surface_cost)), gains, repeats=3)
-        key = "checkpointed blocks of 100 steps" if checkpoint else "no checkpointing"
-        out[key] = {"forward_run_s": f_run, "forward_compile_s": f_compile, "gradient_run_s": b_run,
-                    "gradient_compile_s": b_compile, "ratio_gradient_to_forward": b_run / f_run}
-        print(f"gradient/forward ({key}): {b_run:.3f} s / {f_run:.3f} s = {b_run / f_run:.2f}x")
+    for key, mode in modes.items():
+        out[key] = {"checkpoint": mode, "forward_run_s": best["forward"], "forward_compile_s": compile_s["forward"],
+                    "gradient_run_s": best[key], "gradient_compile_s": compile_s[key],
+                    "ratio_gradient_to_forward": best[key] / best["forward"]}
+        print(f"gradient/forward ({key}): {best[key]:.3f} s / {best['forward']:.3f} s = {best[key] / best['forward']:.2f}x")
     cost = f"mean over {n}x{n} Δθ×Δb cells of RMSEx + 0.1 RMSu, QP-ARCLF, {t_final} s at 1 kHz ({n * n * steps:,} steps)"
-    return {"cost": cost,
-            "wrt": "(gamma, K_r, eta_a, eta_b)", "results": out}
+    return {"cost": cost, "wrt": "(gamma, K_r, eta_a, eta_b)", "timing": "compiled first, then run in turn, best of 4 each",
+            "results": out}
 
 
 def gradient_memory(t_final):
     """Memory of the reverse-mode gradient of one long QP-ARCLF run: all steps stored against checkpointed blocks."""
     steps = int(round(t_final / 1e-3))
     out = {}
-    for checkpoint, save_every in ((False, 1000), (True, 1000)):
+    for checkpoint, save_every in ((False, 1000), ("block", 1000), ("step", 1000)):
         def cost(gains, checkpoint=checkpoint, save_every=save_every):
             controller = eqx.tree_at(lambda c: (c.clf.gamma, c.robust_gain, c.eta_a, c.eta_b), arclf(), tuple(gains))
             m = simulate(InvertedPendulum().perturbed(0.3, -0.2), controller, jnp.zeros(2), t_final=t_final, dt=1e-3,
@@ -137,7 +156,8 @@ def gradient_memory(t_final):
             start = time.perf_counter()
             jax.block_until_ready(f(gains))
             record["forward_run_s"] = time.perf_counter() - start
-        key = "checkpointed (one carry per 1000-step block)" if checkpoint else "no checkpointing (every step stored)"
+        key = {False: "no checkpointing (every step stored)", "block": "checkpointed (one carry per 1000-step block)",
+               "step": "checkpointed steps (one carry per step)"}[checkpoint]
         out[key] = record
         timing = f", gradient {record['gradient_run_s']:.2f} s, forward {record['forward_run_s']:.2f} s" if checkpoint else ""
         print(f"{key}: temp {record['temp_bytes'] / 2**20:.1f} MiB, compile {compile_s:.1f} s{timing}")
@@ -158,7 +178,7 @@ def main():
     if "worst" in parts:
         report["worst_case_vs_grid"] = worst_case_vs_grid(*((5.0, 5) if args.quick else (30.0, 11)))
     if "ratio" in parts:
-        report["gradient_vs_forward"] = gradient_ratio(*((5.0, 2) if args.quick else (30.0, 3)))
+        report["gradient_vs_forward"] = gradient_ratio(*((5.0, 2) if args.quick else (30.0, 11)))
     if "memory" in parts:
         report["long_horizon_gradient_memory"] = gradient_memory(10.0 if args.quick else 100.0)
     report["environment"] = {"jax": jax.__version__, "device": str(jax.devices()[0]), "python": platform.python_version(),

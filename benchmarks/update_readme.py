@@ -49,7 +49,8 @@ def rows():
         g = arclf["reverse_mode_gradient"]
         fm = arclf.get("forward_mode_gradient")
         where = f"{arclf['environment']['device']}, {arclf['environment']['cpu_count']} cores"
-        grads = f"reverse-mode gradient {g['ratio_to_forward']:.1f}× the forward run" + (
+        ck = f" (checkpoint={g['checkpoint']!r})" if g.get("checkpoint") else ""
+        grads = f"reverse-mode gradient{ck} {g['ratio_to_forward']:.1f}× the forward run" + (
             f", forward-mode (jacfwd, 4 gains) {fm['ratio_to_forward']:.1f}×" if fm else "")
         out.append(f"| QP-ARCLF {arclf['grid']} surface, {arclf['t_final']:g} s at {1 / arclf['dt']:g} Hz, float64 | "
                    f"run {f['run_s']:.2f} s (compile {f['compile_s']:.1f} s), {f['sim_steps_per_s'] / 1e6:.2f} M sim-steps/s | "

@@ -222,7 +222,9 @@ def _simulate(plant, controller, x0, disturbance, measurement_noise, solver, num
         return (x_new, continuous_new, discrete, acc, diverged_new), record
 
     if checkpoint == "step":
-        step = jax.checkpoint(step)
+        # prevent_cse=False: scan already keeps the remat separate, and the optimisation barrier of the
+        # default would stop XLA hoisting gain-only work (eigenvalues of P, Riccati data) out of the loop.
+        step = jax.checkpoint(step, prevent_cse=False)
 
     def block(carry, block_index):
         first = block_index * save_every
@@ -233,7 +235,7 @@ def _simulate(plant, controller, x0, disturbance, measurement_noise, solver, num
         return carry, record
 
     if checkpoint == "block":
-        block = jax.checkpoint(block)
+        block = jax.checkpoint(block, prevent_cse=False)
     carry0 = (x0, continuous0, discrete0, acc0, jnp.asarray(False))
     num_blocks = num_steps // save_every
     (x_final, cont_final, disc_final, acc, diverged), records = jax.lax.scan(block, carry0, jnp.arange(num_blocks))
