@@ -140,10 +140,13 @@ def main():
     # NumPy per-step loop of the same controller on a subset, extrapolated.
     subset_s, picks = (0.5, 2) if args.quick else (2.0, 3)
     grid = np.linspace(-0.5, 0.5, n)
-    start = time.perf_counter()
-    for a, b in [(grid[0], grid[0]), (grid[n // 2], grid[n // 2]), (grid[-1], grid[0])][:picks]:
-        numpy_arclf_loop(((1 + a), -(1 + a)), 1 + b, theta0=(1.0, -1.0), t_final=subset_s, dt=dt)
-    numpy_us = (time.perf_counter() - start) / (picks * subset_s / dt) * 1e6
+    numpy_rounds = []  # best of 3, as the JAX runs are best of 4: both sides get the machine's quiet moments
+    for _ in range(3):
+        start = time.perf_counter()
+        for a, b in [(grid[0], grid[0]), (grid[n // 2], grid[n // 2]), (grid[-1], grid[0])][:picks]:
+            numpy_arclf_loop(((1 + a), -(1 + a)), 1 + b, theta0=(1.0, -1.0), t_final=subset_s, dt=dt)
+        numpy_rounds.append(time.perf_counter() - start)
+    numpy_us = min(numpy_rounds) / (picks * subset_s / dt) * 1e6
     numpy_full_s = numpy_us * 1e-6 * steps
     surface_cost, (dth, db) = build(t_final, dt, n)
     gains = jnp.array([2.0, 1.2, 1.0, 1.0])
@@ -178,7 +181,7 @@ def main():
         "grid": f"{n}x{n}", "t_final": t_final, "dt": dt, "sim_steps": steps, "dtype": "float64", "unroll": UNROLL,
         "jax_forward": {"compile_s": f_compile, "run_s": f_run, "sim_steps_per_s": steps / f_run},
         "numpy_per_step_loop": {"us_per_step": numpy_us, "extrapolated_full_surface_s": numpy_full_s,
-                                "note": f"timed on {picks} cells x {subset_s} s, extrapolated linearly"},
+                                "note": f"timed on {picks} cells x {subset_s} s (best of 3), extrapolated linearly"},
         "speedup_vs_numpy_loop": numpy_full_s / f_run,
         "reverse_mode_gradient": {"compile_s": b_compile, "run_s": b_run, "ratio_to_forward": b_run / f_run,
                                   "wrt": "(gamma, K_r, eta_a, eta_b) of the surface-mean RMSEx + 0.1 RMSu",

@@ -14,8 +14,10 @@ import argparse
 import functools
 import itertools
 import json
+import os
 import platform
 import time
+from pathlib import Path
 
 import jax
 
@@ -145,8 +147,9 @@ def main():
     parser.add_argument("--grid", type=int, default=10, help="grid points per axis (members = grid^2)")
     parser.add_argument("--numpy-members", type=int, default=2)
     parser.add_argument("--numpy-t-final", type=float, default=1.0)
-    parser.add_argument("--out", default=None)
+    parser.add_argument("--out", default=None, help="default: benchmarks/results/ch4_sweep.json (quick: results/quick/)")
     args = parser.parse_args()
+    load_at_start = os.getloadavg()[0]
     t_final, grid = (1.0, 3) if args.quick else (args.t_final, args.grid)
     sc = load_scenario("ch4-sweep-flexible-joint")
     plant, nominal, reference = build_plant(sc.plant), build_plant(sc.model), build_reference(sc.reference)
@@ -160,9 +163,11 @@ def main():
         t0 = time.perf_counter()
         compiled = sweep.lower(de, ds).compile()
         compile_s = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        out = jax.block_until_ready(compiled(de, ds))
-        run_s = time.perf_counter() - t0
+        run_s = float("inf")
+        for _ in range(2):  # best of 2 (the NumPy loop below is best of 2 too)
+            t0 = time.perf_counter()
+            out = jax.block_until_ready(compiled(de, ds))
+            run_s = min(run_s, time.perf_counter() - t0)
         rows[variant["label"]] = {
             "members": int(de.size),
             "compile_s": compile_s,
@@ -188,10 +193,12 @@ def main():
         else:
             continue
         np_members = [(0.4, 1.0), (0.0, 0.0), (0.9, 2.25)][: args.numpy_members]
-        t0 = time.perf_counter()
-        for delta, scale in np_members:
-            numpy_loop(delta, scale)
-        np_s = time.perf_counter() - t0
+        np_s = float("inf")
+        for _ in range(2):
+            t0 = time.perf_counter()
+            for delta, scale in np_members:
+                numpy_loop(delta, scale)
+            np_s = min(np_s, time.perf_counter() - t0)
         np_steps = len(np_members) * round(args.numpy_t_final / args.dt)
         np_rate = np_steps / np_s
         row = rows[variant["label"]]
@@ -219,13 +226,17 @@ def main():
         "quick": args.quick,
         "note": "disturbance without the noise term (the NumPy loops cannot reproduce JAX's PRNG); each row's ratio is to a "
         "NumPy per-step loop of that controller (the proposed one with networks off: sympy-derived virtual-input "
-        "derivatives, QP by active-set enumeration), timed on a subset and extrapolated; machine shared with 2 other jobs",
+        "derivatives, QP by active-set enumeration), timed on a subset and extrapolated (best of 2 on both sides)",
+        "load_average_1min_at_start": load_at_start,
         "rows": rows,
     }
     print(json.dumps({k: v for k, v in info.items() if k != "rows"}))
-    if args.out:
-        with open(args.out, "w") as f:
-            json.dump(info, f, indent=1)
+    results = Path(__file__).resolve().parent / "results"
+    out_path = Path(args.out) if args.out else (results / "quick" if args.quick else results) / "ch4_sweep.json"
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    with open(out_path, "w") as f:
+        json.dump(info, f, indent=1)
+    print(f"wrote {out_path}")
 
 
 if __name__ == "__main__":

@@ -32,12 +32,13 @@ def rows():
                        f"({r['grid_simulations']} runs) | {found} | {tuning['environment']['device']} |")
     if tuning and "long_horizon_gradient_memory" in tuning:
         m = tuning["long_horizon_gradient_memory"]
-        res = list(m["results"].values())
-        ck = res[1]
-        out.append(f"| reverse-mode gradient memory, {m['run']} | temporaries {res[0]['temp_bytes'] / 2**20:.1f} MiB "
-                   f"without checkpointing, {ck['temp_bytes'] / 2**20:.1f} MiB with `checkpoint=True` | gradient "
-                   f"{ck['gradient_run_s']:.1f} s = {ck['gradient_run_s'] / ck['forward_run_s']:.1f}× the forward run | "
-                   f"{tuning['environment']['device']} |")
+        res = list(m["results"].items())
+        plain, checkpointed = res[0][1], res[1:]
+        mem = "; ".join(f"{r['temp_bytes'] / 2**20:.1f} MiB {label}" for label, r in checkpointed)
+        times = "; ".join(f"{label.split(' (')[0]}: gradient {r['gradient_run_s']:.1f} s = "
+                          f"{r['gradient_run_s'] / r['forward_run_s']:.1f}× the forward run" for label, r in checkpointed)
+        out.append(f"| reverse-mode gradient memory, {m['run']} | temporaries {plain['temp_bytes'] / 2**20:.1f} MiB "
+                   f"without checkpointing; {mem} | {times} | {tuning['environment']['device']} |")
     if tuning and "gradient_vs_forward" in tuning:
         g = tuning["gradient_vs_forward"]
         ratios = ", ".join(f"{k}: {v['ratio_gradient_to_forward']:.1f}×" for k, v in g["results"].items())

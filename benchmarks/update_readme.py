@@ -84,7 +84,8 @@ def rows():
             out.append(f"| Ch.4 sweep, {label}, {r['members']} members, {ch4['t_final']:g} s at {1 / ch4['dt']:g} Hz | "
                        f"run {r['run_s']:.2f} s (compile {r['compile_s']:.1f} s), {r['sim_steps_per_s'] / 1e6:.2f} M sim-steps/s | "
                        f"{ratio} | {ch4['device']}, {ch4['cpu_count']} cores |")
-    known = {"sweep.json", "arclf_surface.json", "ch3_sweep.json", "ch4_sweep.json", "ch5_sweep.json", "qp.json", "qp_quick.json"}
+    known = {"sweep.json", "arclf_surface.json", "ch3_sweep.json", "ch4_sweep.json", "ch5_sweep.json", "qp.json", "qp_quick.json",
+             "tuning.json", "montecarlo.json"}  # the last two: tuning_rows.py
     for path in sorted(RESULTS.glob("*.json")):  # benchmarks added later: a generic row from their own fields
         if path.name in known or "quick" in path.stem:
             continue

@@ -37,6 +37,7 @@ def test_shipped_scenarios_validate():
         (lambda d: d["simulation"].update(x0=[0.0, 0.0, 1.0]), r"x0.*2 numbers"),
         (lambda d: d["simulation"].update(dt=-0.001), r"dt.*> 0"),
         (lambda d: d["simulation"].update(save_every=7), r"save_every.*divisor"),
+        (lambda d: d["simulation"].update(checkpoint="always"), r"checkpoint.*one of"),
         (lambda d: d["sweep"]["axes"].update(delta_b={"start": -1.5, "stop": 0.5, "num": 3}), r"delta_b.*\(-1, inf\)"),
         (lambda d: d["sweep"]["axes"].update(delta_theta=[-1.0, 0.0]), r"delta_theta.*\(-1, inf\)"),
         (lambda d: d["sweep"].update(metrics=["rmsee"]), r"metrics\[0\].*one of"),

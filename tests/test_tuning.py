@@ -117,6 +117,21 @@ def test_closed_loop_cost_gradient_matches_central_differences():
     np.testing.assert_allclose(grad, np.asarray(fd), rtol=1e-4)
 
 
+def test_checkpoint_modes_give_the_same_gradient():
+    # Rematerialisation changes what reverse mode stores, never what it computes.
+    def cost(gains, checkpoint):
+        controller = make_qp_clbf(amplitude=1.2, u_max=4.0)
+        controller = eqx.tree_at(lambda c: (c.clf.gamma, c.robust_gain, c.barrier_gain), controller, tuple(gains))
+        traj = simulate(PLANT, controller, jnp.array([0.0, 0.9]), t_final=2.0, dt=1e-3, save_every=10, checkpoint=checkpoint)
+        return COST(traj, PLANT)
+
+    gains = jnp.array([0.3, 0.3, 5.0])
+    grads = [np.asarray(jax.jit(jax.grad(cost), static_argnums=1)(gains, mode)) for mode in (False, "block", "step")]
+    assert np.sum(np.abs(grads[0]) > 1e-8) >= 2, grads[0]  # a test of something: at least two gains matter
+    for other in grads[1:]:
+        np.testing.assert_allclose(other, grads[0], rtol=1e-12, atol=1e-15)
+
+
 # --- the tuning loop ----------------------------------------------------------------------
 def _bowl(gains):
     # Minimum at gamma = 0.5, beta = 20 (both positive): log-scale quadratic.

@@ -21,6 +21,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
+from .._linalg import solve_spd
 from .._misc import as_float
 
 
@@ -101,7 +102,7 @@ class KinematicKalmanFilter(eqx.Module):
         R = self._R(mean.dtype)
         S = jnp.einsum("ij,njk,lk->nil", H, cov, H) + R[None]
         PHt = jnp.einsum("nij,kj->nik", cov, H)
-        K = jnp.linalg.solve(S, jnp.swapaxes(PHt, -1, -2))  # (n, 2, d) = S⁻¹ H P (S symmetric)
+        K = solve_spd(S, jnp.swapaxes(PHt, -1, -2))  # (n, 2, d) = S⁻¹ H P (S = H P Hᵀ + R, R ≻ 0)
         K = jnp.swapaxes(K, -1, -2)
         innovation = y - jnp.einsum("ij,nj->ni", H, mean)
         mean = mean + jnp.einsum("nij,nj->ni", K, innovation)

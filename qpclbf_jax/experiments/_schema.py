@@ -53,6 +53,8 @@ SIMULATION_FIELDS = {
     "divergence_bound": Field("number", 1e6, positive=True),
     "control": Field("string", "zoh", choices=("zoh", "continuous")),
     "unroll": Field("int", 1, positive=True, doc="inner-scan unroll (speed knob, same results)"),
+    "checkpoint": Field("string", "none", choices=("none", "block", "step"),
+                        doc="reverse-mode rematerialisation of simulate: 'step' the fastest gradient on CPU, 'block' the least memory"),
 }
 DISTURBANCE_TYPES = {
     "push": {"magnitude": Field("vector", REQUIRED), "start": Field("number", 0.0, nonnegative=True),

@@ -20,6 +20,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
+from .._linalg import solve_identity_plus_psd_product
 from .._misc import as_float, as_inexact
 from ._history_stack import HistoryStack
 
@@ -65,4 +66,4 @@ class ConcurrentLearning(eqx.Module):
         H, b = stack.normal_equations()
         lhs = jnp.eye(p, dtype=H.dtype) + dt * eta_b[:, None] * H
         rhs = estimate + dt * (-self.eta_instant * instantaneous + eta_b * b)
-        return jnp.linalg.solve(lhs, rhs)
+        return solve_identity_plus_psd_product(lhs, rhs)  # I + dt diag(eta_b) H, H = sum Phi_i^T Phi_i >= 0

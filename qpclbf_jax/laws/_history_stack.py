@@ -36,13 +36,15 @@ def _information(regressors, mask):
     return jnp.einsum("mqr,mqs->rs", weighted, regressors)
 
 
-def min_eigenvalue(H: Float[Array, "r r"], sweeps: int = 8) -> Float[Array, ""]:
+def min_eigenvalue(H: Float[Array, "r r"], sweeps: int | None = None) -> Float[Array, ""]:
     """Smallest eigenvalue of a small symmetric matrix, in straight-line elementwise code.
 
     `jnp.linalg.eigvalsh` is a LAPACK call on CPU whose per-call overhead dominates a closed
     loop that evaluates it `capacity + 1` times per sample; here r = 1, 2 use the closed form
-    and larger r a fixed number of cyclic Jacobi sweeps (quadratically convergent: 8 sweeps
-    reach round-off for the r <= 8 of this library), which XLA fuses and vmaps.
+    and larger r a fixed number of cyclic Jacobi sweeps (quadratically convergent), which XLA
+    fuses and vmaps. The default `sweeps = min(r + 1, 8)` reaches round-off: on 3,000 random
+    information matrices $Z^TZ$ with column scales over six decades, per r = 3..6 the largest
+    error was below 5e-16 of $\\lambda_{max}$ with r + 1 sweeps (and 2e-10 to 5e-5 with one fewer for r >= 4).
     """
     r = H.shape[0]
     if r == 1:
@@ -54,6 +56,7 @@ def min_eigenvalue(H: Float[Array, "r r"], sweeps: int = 8) -> Float[Array, ""]:
         # The unrolled sweeps have r(r-1)/2 rotations each: for the RBF features of Chapter 4 (r = 26) that is
         # thousands of straight-line ops per call, and XLA's compile time explodes; LAPACK is the cheaper trade there.
         return jnp.linalg.eigvalsh(0.5 * (H + H.T))[0]
+    sweeps = min(r + 1, 8) if sweeps is None else sweeps
     pairs = [(p, q) for p in range(r - 1) for q in range(p + 1, r)]
 
     def sweep(_, A):
@@ -72,7 +75,8 @@ def min_eigenvalue(H: Float[Array, "r r"], sweeps: int = 8) -> Float[Array, ""]:
             A = A.at[:, p].set(c * col_p - sn * col_q).at[:, q].set(sn * col_p + c * col_q)
         return A
 
-    A = jax.lax.fori_loop(0, sweeps, sweep, 0.5 * (H + H.T))
+    # unroll=True: straight-line sweeps fuse; a rolled loop costs a dozen kernels per rotation per sweep.
+    A = jax.lax.fori_loop(0, sweeps, sweep, 0.5 * (H + H.T), unroll=True)
     return jnp.min(jnp.diagonal(A))
 
 

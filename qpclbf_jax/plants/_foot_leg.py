@@ -74,7 +74,8 @@ class FootLeg(AbstractUnderactuatedPlant):
         a = self.m_l * self.l_cm**2 + self.I_l
         m = self.m_f + self.m_l + 0 * s
         a = a + 0 * s
-        return jnp.stack([jnp.stack([m, s, s]), jnp.stack([s, a + self.I_f, a]), jnp.stack([s, a, a])])
+        # One stack of the nine entries: nested stacks are four concatenations (kernels) per call.
+        return jnp.stack([m, s, s, s, a + self.I_f, a, s, a, a]).reshape(3, 3)
 
     def spring_deflections(self, q: Float[Array, " 3"]) -> Float[Array, " 2"]:
         """$[y_r, y_l] = [y - \\delta\\sin\\theta,\\ y + \\delta\\sin\\theta]$."""

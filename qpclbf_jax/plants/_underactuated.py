@@ -27,6 +27,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from .._linalg import solve_spd
 from ._base import AbstractPlant
 
 
@@ -95,7 +96,7 @@ class AbstractUnderactuatedPlant(AbstractPlant):
         r"""$\ddot q = M^{-1}(Su + d - C\dot q - \Phi)$."""
         tau = self.input_matrix(q.dtype) @ u + d
         rhs = tau - self.coriolis_matrix(q, qdot) @ qdot - self.generalized_forces(q, qdot)
-        return jnp.linalg.solve(self.mass_matrix(q), rhs)
+        return solve_spd(self.mass_matrix(q), rhs)  # M is symmetric positive definite (Property 1)
 
     def vector_field(self, t, x, u, d):
         """$\\dot x = [\\dot q;\\ \\ddot q]$."""

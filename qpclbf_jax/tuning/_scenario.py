@@ -31,7 +31,7 @@ def _variant(scenario, variant):
 
 
 def scenario_cell_cost(scenario, *, variant: str | int = 0, cost: ClosedLoopCost | None = None,
-                       t_final: float | None = None, save_every: int | None = None,
+                       t_final: float | None = None, save_every: int | None = None, checkpoint: str | None = None,
                        ) -> Callable[[Mapping[str, Array], Mapping[str, Array]], Float[Array, ""]]:
     """The cost of one closed-loop run of a scenario variant, as a function of gains and an uncertainty point.
 
@@ -42,6 +42,8 @@ def scenario_cell_cost(scenario, *, variant: str | int = 0, cost: ClosedLoopCost
         t_final: Override of the scenario's horizon (shorter runs for tuning); must be a whole
             number of `save_every` periods.
         save_every: Override of the scenario's `save_every` (the saved-sample cost terms use it).
+        checkpoint: Override of the scenario's `[simulation] checkpoint` (`"none"`, `"block"` or
+            `"step"`: the rematerialisation of reverse mode; `"step"` is the fastest gradient on CPU).
 
     Returns:
         `cell(gains, point) -> J`: `gains` are controller fields (e.g. `gamma`, `robust_gain`,
@@ -70,6 +72,10 @@ def scenario_cell_cost(scenario, *, variant: str | int = 0, cost: ClosedLoopCost
         sim["metrics_window"] = [min(sim["metrics_window"][0], float(t_final)), float(t_final)]
     if save_every is not None:
         sim["save_every"] = int(save_every)
+    if checkpoint is not None:
+        if checkpoint not in ("none", "block", "step"):
+            raise ValueError(f"scenario_cell_cost: `checkpoint` must be 'none', 'block' or 'step', got {checkpoint!r}.")
+        sim["checkpoint"] = checkpoint
     kwargs = simulate_kwargs(sim)
     plant0, model = build_plant(scenario.plant), build_plant(scenario.model)
     reference = build_reference(scenario.reference)
