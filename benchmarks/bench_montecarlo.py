@@ -47,7 +47,7 @@ def worker(members, t_final, chunk, shard):
         # Drawn as one table per member: GaussianNoise's per-evaluation draws would dominate the run time.
         noise = TabulatedNoise.draw(jax.random.fold_in(key, 99), jnp.array([1e-3, 1e-3]), num_periods=steps, period=DT)
         m = simulate(plant, controller, jnp.stack([s["x1"], s["x2"]]), t_final=t_final, dt=DT, disturbance=push,
-                     measurement_noise=noise, save_every=steps, unroll=4).metrics
+                     measurement_noise=noise, save_every=steps).metrics  # unroll=1 (default): the faster loop here
         return {"rmse": m.rmse[0], "rmse_rate": m.rmse_rate[0], "rms_u": m.rms_u[0], "peak_u": m.peak_u[0],
                 "relaxed_fraction": m.relaxed_fraction, "diverged": m.diverged.astype(float), **s}
 
