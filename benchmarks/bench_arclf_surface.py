@@ -33,6 +33,8 @@ from qpclbf_jax.plants import InvertedPendulum  # noqa: E402
 from qpclbf_jax.sim import SinusoidReference, simulate  # noqa: E402
 from qpclbf_jax.testing import numpy_arclf_loop  # noqa: E402
 
+from _timing import timed_side_by_side  # noqa: E402  (benchmarks/, the script's folder)
+
 
 # simulate(unroll=1): unrolling the inner scan makes this closed loop slower on CPU, forward and
 # (twice as much) reverse; measured 2026-12-15 (unroll 4: 37.6 ms, 1: 32.2 ms per simulated second).
@@ -109,25 +111,6 @@ def timed(fn, *args, repeats):
         jax.block_until_ready(compiled(*args))
         runs.append(time.perf_counter() - start)
     return compile_s, min(runs)
-
-
-def timed_side_by_side(fns, args, rounds=4):
-    """Compile each of `fns` on `args`, then run them in turn `rounds` times; best run of each.
-
-    Interleaving makes a ratio between them robust to the slow drifts of a shared machine.
-    """
-    compiled, compile_s = {}, {}
-    for name, fn in fns.items():
-        start = time.perf_counter()
-        compiled[name] = fn.lower(*args).compile()
-        compile_s[name] = time.perf_counter() - start
-    best = {name: float("inf") for name in fns}
-    for _ in range(rounds):
-        for name, fn in compiled.items():
-            start = time.perf_counter()
-            jax.block_until_ready(fn(*args))
-            best[name] = min(best[name], time.perf_counter() - start)
-    return compile_s, best
 
 
 def main():

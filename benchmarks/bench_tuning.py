@@ -29,6 +29,8 @@ from qpclbf_jax.sim import SinusoidReference, simulate  # noqa: E402
 from qpclbf_jax.sweep import grid_sweep  # noqa: E402
 from qpclbf_jax.tuning import ClosedLoopCost, scenario_cell_cost, worst_case_search  # noqa: E402
 
+from _timing import timed_side_by_side  # noqa: E402  (benchmarks/, the script's folder)
+
 
 def arclf():
     return QPARCLF(reference=SinusoidReference(0.5, 1.0), model=InvertedPendulum(),
@@ -106,17 +108,7 @@ def gradient_ratio(t_final, n):
     modes = {"no checkpointing": False, "checkpointed blocks of 100 steps": "block", "checkpointed steps": "step"}
     fns = {"forward": jax.jit(surface_cost)}
     fns.update({key: jax.jit(jax.grad(functools.partial(surface_cost, checkpoint=mode))) for key, mode in modes.items()})
-    compiled, compile_s = {}, {}
-    for name, fn in fns.items():
-        start = time.perf_counter()
-        compiled[name] = fn.lower(gains).compile()
-        compile_s[name] = time.perf_counter() - start
-    best = {name: float("inf") for name in fns}
-    for _ in range(4):
-        for name, fn in compiled.items():
-            start = time.perf_counter()
-            jax.block_until_ready(fn(gains))
-            best[name] = min(best[name], time.perf_counter() - start)
+    compile_s, best = timed_side_by_side(fns, (gains,), rounds=4)
     out = {}
     for key, mode in modes.items():
         out[key] = {"checkpoint": mode, "forward_run_s": best["forward"], "forward_compile_s": compile_s["forward"],

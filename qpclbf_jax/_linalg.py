@@ -12,29 +12,68 @@ from jaxtyping import Array, Float
 UNROLL_MAX = 6  # beyond this the unrolled code grows as n^3 ops and compile time with it
 
 
+def cholesky_unrolled(H: Float[Array, "*batch n n"]) -> list[list[Array]]:
+    r"""Lower Cholesky factor $L$ with $L L^\top = H$, as a nested list `L[i][j]` ($j \le i$).
+
+    `H` must be positive definite (it is, by the problem form); no pivoting is needed then.
+    """
+    n = H.shape[-1]
+    L: list[list[Array]] = [[None] * n for _ in range(n)]  # type: ignore[list-item]
+    for j in range(n):
+        d = H[..., j, j] - sum(
+            (L[j][p] ** 2 for p in range(j)), start=jnp.zeros_like(H[..., 0, 0])
+        )
+        L[j][j] = jnp.sqrt(d)
+        for i in range(j + 1, n):
+            s = H[..., i, j] - sum(
+                (L[i][p] * L[j][p] for p in range(j)),
+                start=jnp.zeros_like(H[..., 0, 0]),
+            )
+            L[i][j] = s / L[j][j]
+    return L
+
+
+def forward_sub(
+    L: list[list[Array]], B: Float[Array, "*batch n m"]
+) -> Float[Array, "*batch n m"]:
+    r"""$L^{-1} B$ for the unrolled lower factor `L` (rows of `B` along axis -2)."""
+    n = len(L)
+    rows = []
+    for i in range(n):
+        s = B[..., i, :]
+        for p in range(i):
+            s = s - L[i][p][..., None] * rows[p]
+        rows.append(s / L[i][i][..., None])
+    return jnp.stack(rows, axis=-2)
+
+
+def backward_sub_t(
+    L: list[list[Array]], B: Float[Array, "*batch n"]
+) -> Float[Array, "*batch n"]:
+    r"""$L^{-\top} B$ for the unrolled lower factor `L` and a vector `B`."""
+    n = len(L)
+    x: list[Array] = [None] * n  # type: ignore[list-item]
+    for i in reversed(range(n)):
+        s = B[..., i]
+        for p in range(i + 1, n):
+            s = s - L[p][i] * x[p]
+        x[i] = s / L[i][i]
+    return jnp.stack(x, axis=-1)
+
+
 def solve_spd(A: Float[Array, "*batch n n"], b: Float[Array, "..."]) -> Float[Array, "..."]:
     r"""$A^{-1}b$ for symmetric positive definite $A$ (a mass matrix, an innovation covariance), by an unrolled Cholesky factorisation.
 
     `b` is a vector `(..., n)` or a matrix `(..., n, m)` of right-hand sides; leading axes of `A` and `b` broadcast.
     """
     n = A.shape[-1]
-    if n > UNROLL_MAX:
-        return jnp.linalg.solve(A, b) if b.ndim == A.ndim else jnp.linalg.solve(A, b[..., None])[..., 0]
     vector = b.ndim == A.ndim - 1
-    B = b[..., None] if vector else b  # (..., n, m)
-    zero = jnp.zeros_like(A[..., 0, 0])
-    L = [[None] * n for _ in range(n)]
-    for j in range(n):
-        L[j][j] = jnp.sqrt(A[..., j, j] - sum((L[j][p] ** 2 for p in range(j)), start=zero))
-        for i in range(j + 1, n):
-            L[i][j] = (A[..., i, j] - sum((L[i][p] * L[j][p] for p in range(j)), start=zero)) / L[j][j]
-    y = [None] * n
-    for i in range(n):  # L y = B
-        y[i] = (B[..., i, :] - sum((L[i][p][..., None] * y[p] for p in range(i)), start=zero[..., None])) / L[i][i][..., None]
-    x = [None] * n
-    for i in reversed(range(n)):  # L^T x = y
-        x[i] = (y[i] - sum((L[p][i][..., None] * x[p] for p in range(i + 1, n)), start=zero[..., None])) / L[i][i][..., None]
-    X = jnp.stack(x, axis=-2)
+    if n > UNROLL_MAX:
+        return jnp.linalg.solve(A, b[..., None])[..., 0] if vector else jnp.linalg.solve(A, b)
+    L = cholesky_unrolled(A)
+    Y = forward_sub(L, b[..., None] if vector else b)  # L Y = B
+    # L^T X = Y, column by column (the right-hand sides are few).
+    X = jnp.stack([backward_sub_t(L, Y[..., j]) for j in range(Y.shape[-1])], axis=-1)
     return X[..., 0] if vector else X
 
 

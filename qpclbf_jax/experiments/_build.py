@@ -60,5 +60,5 @@ def simulate_kwargs(sim: dict) -> dict:
     """Keyword arguments of `simulate` from the `[simulation]` table."""
     return dict(t_final=sim["t_final"], dt=sim["dt"], solver=SOLVER_CLASSES[sim["solver"]](),
                 substeps=sim["substeps"], save_every=sim["save_every"], control=sim["control"], unroll=sim["unroll"],
-                checkpoint={"none": False}.get(sim.get("checkpoint", "none"), sim.get("checkpoint")),
+                checkpoint=False if sim["checkpoint"] == "none" else sim["checkpoint"],
                 metrics_window=tuple(sim["metrics_window"]), divergence_bound=sim["divergence_bound"])

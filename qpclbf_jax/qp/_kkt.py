@@ -20,54 +20,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
-
-def cholesky_unrolled(H: Float[Array, "*batch n n"]) -> list[list[Array]]:
-    r"""Lower Cholesky factor $L$ with $L L^\top = H$, as a nested list `L[i][j]` ($j \le i$).
-
-    `H` must be positive definite (it is, by the problem form); no pivoting is needed then.
-    """
-    n = H.shape[-1]
-    L: list[list[Array]] = [[None] * n for _ in range(n)]  # type: ignore[list-item]
-    for j in range(n):
-        d = H[..., j, j] - sum(
-            (L[j][p] ** 2 for p in range(j)), start=jnp.zeros_like(H[..., 0, 0])
-        )
-        L[j][j] = jnp.sqrt(d)
-        for i in range(j + 1, n):
-            s = H[..., i, j] - sum(
-                (L[i][p] * L[j][p] for p in range(j)),
-                start=jnp.zeros_like(H[..., 0, 0]),
-            )
-            L[i][j] = s / L[j][j]
-    return L
-
-
-def forward_sub(
-    L: list[list[Array]], B: Float[Array, "*batch n m"]
-) -> Float[Array, "*batch n m"]:
-    r"""$L^{-1} B$ for the unrolled lower factor `L` (rows of `B` along axis -2)."""
-    n = len(L)
-    rows = []
-    for i in range(n):
-        s = B[..., i, :]
-        for p in range(i):
-            s = s - L[i][p][..., None] * rows[p]
-        rows.append(s / L[i][i][..., None])
-    return jnp.stack(rows, axis=-2)
-
-
-def backward_sub_t(
-    L: list[list[Array]], B: Float[Array, "*batch n"]
-) -> Float[Array, "*batch n"]:
-    r"""$L^{-\top} B$ for the unrolled lower factor `L` and a vector `B`."""
-    n = len(L)
-    x: list[Array] = [None] * n  # type: ignore[list-item]
-    for i in reversed(range(n)):
-        s = B[..., i]
-        for p in range(i + 1, n):
-            s = s - L[p][i] * x[p]
-        x[i] = s / L[i][i]
-    return jnp.stack(x, axis=-1)
+from .._linalg import backward_sub_t, cholesky_unrolled, forward_sub
 
 
 def _ldl_core(get_M, get_r, m: int, rtol: float):
