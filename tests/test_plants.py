@@ -15,6 +15,24 @@ def test_pendulum_vector_field_is_2_86():
     np.testing.assert_allclose(plant.drift(x), jnp.dot(plant.theta, plant.regressor(x)), rtol=1e-14)
 
 
+@pytest.mark.parametrize("x", [[0.4, -1.2], [-2.0, 0.7], [0.0, 0.0], [3.0, 1e-3]])
+def test_pendulum_basis_derivatives_match_the_plain_expression(x):
+    # The basis has a hand-written JVP (elementwise, for a cheap transpose); its first and second
+    # derivatives, forward and reverse, must be those of the expression itself.
+    x = jnp.asarray(x, jnp.float64)
+    plain = lambda z: jnp.stack([jnp.sin(z[0]), z[1] * jnp.abs(z[1])])
+    basis = InvertedPendulum().regressor
+    np.testing.assert_allclose(basis(x), plain(x), rtol=0, atol=0)
+    for transform in (jax.jacfwd, jax.jacrev):
+        np.testing.assert_allclose(transform(basis)(x), transform(plain)(x), rtol=1e-15, atol=1e-15)
+    np.testing.assert_allclose(jax.hessian(lambda z: jnp.sum(basis(z) * jnp.array([0.3, -1.1])))(x),
+                               jax.hessian(lambda z: jnp.sum(plain(z) * jnp.array([0.3, -1.1])))(x), rtol=1e-14, atol=1e-15)
+    # and against central differences, independently of JAX's own rules
+    h = 1e-6
+    fd = np.stack([(np.asarray(plain(x + h * e)) - np.asarray(plain(x - h * e))) / (2 * h) for e in np.eye(2)], axis=1)
+    np.testing.assert_allclose(jax.jacrev(basis)(x), fd, atol=2e-6)  # O(h) at the kink of x|x|
+
+
 def test_perturbation_is_multiplicative_on_both_components():
     plant = InvertedPendulum().perturbed(0.5, -0.25)
     np.testing.assert_allclose(np.asarray(plant.theta), [1.5, -1.5])

@@ -1,6 +1,7 @@
 """The inverted pendulum (2.86) of the thesis's Chapter 2 experiments."""
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
@@ -9,6 +10,21 @@ from ._base import AbstractSecondOrderPlant
 
 NOMINAL_THETA = (1.0, -1.0)
 NOMINAL_B = 1.0
+
+
+@jax.custom_jvp
+def _pendulum_basis(x):
+    return jnp.stack([jnp.sin(x[0]), x[1] * jnp.abs(x[1])])
+
+
+@_pendulum_basis.defjvp
+def _pendulum_basis_jvp(primals, tangents):
+    # Component i of Φ depends on x_i only, so the Jacobian is diagonal: writing the tangent as one
+    # elementwise product makes its transpose elementwise too. Autodiff of the stack of slices instead
+    # transposes into pads and adds, once per solver stage, and dominated the reverse-mode step.
+    (x,), (x_dot,) = primals, tangents
+    slope = jnp.stack([jnp.cos(x[0]), 2.0 * jnp.abs(x[1])])
+    return _pendulum_basis(x), slope * x_dot
 
 
 class InvertedPendulum(AbstractSecondOrderPlant):
@@ -34,7 +50,7 @@ class InvertedPendulum(AbstractSecondOrderPlant):
 
     def regressor(self, x):
         """$\\Phi(x) = [\\sin x_1, x_2|x_2|]$."""
-        return jnp.stack([jnp.sin(x[0]), x[1] * jnp.abs(x[1])])
+        return _pendulum_basis(x)
 
     def drift(self, x):
         """$f(x) = \\theta^T\\Phi(x)$."""
