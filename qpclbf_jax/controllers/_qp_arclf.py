@@ -46,16 +46,16 @@ class CLDiscreteState(eqx.Module):
     Attributes:
         stack: The history stack $(\\Phi_i, \\hat f_i)$.
         pending: The previous sample (difference mode).
-        smoother: The fixed-point smoother (smoother mode; a dummy in difference mode).
-        smoothing_regressor: $\\Phi$ at the fixed point being smoothed.
-        smoothing_control: $u$ applied at that fixed point.
+        smoother: The fixed-point smoother (smoother mode; `None` in difference mode).
+        smoothing_regressor: $\\Phi$ at the fixed point being smoothed (`None` in difference mode).
+        smoothing_control: $u$ applied at that fixed point (`None` in difference mode).
     """
 
     stack: HistoryStack
     pending: PendingSample
-    smoother: SmootherState
-    smoothing_regressor: Float[Array, " r"]
-    smoothing_control: Float[Array, ""]
+    smoother: SmootherState | None
+    smoothing_regressor: Float[Array, " r"] | None
+    smoothing_control: Float[Array, ""] | None
 
 
 def _novel(stack: HistoryStack, regressor, threshold):
@@ -117,13 +117,15 @@ class QPARCLF(AbstractController):
         dtype = x0.dtype
         r = self.theta0.shape[0]
         theta0 = self.theta0.astype(dtype)
-        kf = self.smoother if self.smoother is not None else KinematicKalmanFilter(1e-3)
-        smoother = kf.smoother_init(x0[:1], x0[1:2])
         zero = jnp.zeros((), dtype)
         pending = PendingSample(jnp.zeros((r,), dtype), zero, zero, zero, jnp.asarray(False))
-        discrete = CLDiscreteState(HistoryStack.empty(self.capacity, (1, r), dtype), pending, smoother,
-                                   jnp.zeros((r,), dtype), zero)
-        return theta0, discrete
+        stack = HistoryStack.empty(self.capacity, (1, r), dtype)
+        if self.derivative == "difference":
+            # No smoother state at all: the closed loop's carry (and reverse mode's tape of it, one copy per
+            # step under checkpoint="step") then holds only what this mode uses, half of it otherwise.
+            return theta0, CLDiscreteState(stack, pending, None, None, None)
+        smoother = self.smoother.smoother_init(x0[:1], x0[1:2])
+        return theta0, CLDiscreteState(stack, pending, smoother, jnp.zeros((r,), dtype), zero)
 
     def _record(self, discrete: CLDiscreteState, t, x):
         """Commit the data point whose acceleration became available at this sample."""
