@@ -1,24 +1,39 @@
 """Timing shared by the benchmarks."""
 
+import statistics
 import time
 
 import jax
 
 
 def timed_side_by_side(fns, args, rounds=4):
-    """Compile each of `fns` on `args`, then run them in turn `rounds` times; best run of each.
+    """Compile each of `fns` on `args`, then run them in turn `rounds` times.
 
-    Interleaving makes a ratio between them robust to the slow drifts of a shared machine.
+    Interleaving makes a ratio between them robust to the slow drifts of a shared machine: its speed
+    here changes by up to 40 % over minutes, so the two runs of one round see the same machine, where
+    the best runs of each function may come from different phases (see `paired_ratio`).
+
+    Returns:
+        `(compile_s, best, per_round)`: compile seconds and best run seconds by name, and the list of
+        each round's run seconds by name.
     """
     compiled, compile_s = {}, {}
     for name, fn in fns.items():
         start = time.perf_counter()
         compiled[name] = fn.lower(*args).compile()
         compile_s[name] = time.perf_counter() - start
-    best = {name: float("inf") for name in fns}
+    per_round = []
     for _ in range(rounds):
+        times = {}
         for name, fn in compiled.items():
             start = time.perf_counter()
             jax.block_until_ready(fn(*args))
-            best[name] = min(best[name], time.perf_counter() - start)
-    return compile_s, best
+            times[name] = time.perf_counter() - start
+        per_round.append(times)
+    best = {name: min(r[name] for r in per_round) for name in fns}
+    return compile_s, best, per_round
+
+
+def paired_ratio(per_round, numerator, denominator):
+    """Median over rounds of the ratio of two functions' run times within the same round."""
+    return statistics.median(r[numerator] / r[denominator] for r in per_round)

@@ -33,14 +33,15 @@ from qpclbf_jax.plants import InvertedPendulum  # noqa: E402
 from qpclbf_jax.sim import SinusoidReference, simulate  # noqa: E402
 from qpclbf_jax.testing import numpy_arclf_loop  # noqa: E402
 
-from _timing import timed_side_by_side  # noqa: E402  (benchmarks/, the script's folder)
+from _timing import paired_ratio, timed_side_by_side  # noqa: E402  (benchmarks/, the script's folder)
 
 
 # simulate(unroll=1): unrolling the inner scan makes this closed loop slower on CPU, forward and
 # (twice as much) reverse; measured 2026-12-15 (unroll 4: 37.6 ms, 1: 32.2 ms per simulated second).
 UNROLL = 1
 SAVE_EVERY = None  # None: 100 saved samples per run (metrics use every sample either way)
-GRADIENT_CHECKPOINT = "step"  # simulate(checkpoint="step"): the fastest reverse mode on CPU (see its docstring)
+GRADIENT_CHECKPOINT = "step"
+ROUNDS = 6  # interleaved rounds of forward / gradient runs (see _timing.timed_side_by_side)  # simulate(checkpoint="step"): the fastest reverse mode on CPU (see its docstring)
 
 
 def build(t_final, dt, n):
@@ -137,8 +138,8 @@ def main():
     backward = jax.jit(jax.grad(lambda g, a, b: surface_cost(g, a, b, checkpoint=GRADIENT_CHECKPOINT)))
     # Forward-mode alternative for few parameters: 4 tangents in one vmapped pass (same gradient).
     forward_mode = jax.jit(jax.jacfwd(surface_cost))
-    compile_s, run_s = timed_side_by_side({"forward": forward, "reverse": backward, "forward_mode": forward_mode},
-                                          (gains, dth, db))
+    compile_s, run_s, rounds = timed_side_by_side({"forward": forward, "reverse": backward, "forward_mode": forward_mode},
+                                                  (gains, dth, db), rounds=ROUNDS)
     f_compile, f_run = compile_s["forward"], run_s["forward"]
     b_compile, b_run = compile_s["reverse"], run_s["reverse"]
     j_compile, j_run = compile_s["forward_mode"], run_s["forward_mode"]
@@ -150,13 +151,16 @@ def main():
         sharded_cost = sharded_surface_cost(surface_cost, n * n)
         s_forward = jax.jit(sharded_cost)
         s_backward = jax.jit(jax.grad(lambda g, a, b, w: sharded_cost(g, a, b, w, checkpoint=GRADIENT_CHECKPOINT)))
-        s_compile, s_run = timed_side_by_side({"forward": s_forward, "reverse": s_backward}, (gains, sdth, sdb, sweight))
+        s_compile, s_run, s_rounds = timed_side_by_side({"forward": s_forward, "reverse": s_backward}, (gains, sdth, sdb, sweight),
+                                                        rounds=ROUNDS)
         sharded = {"devices": len(jax.devices()), "compile_s": s_compile["forward"], "run_s": s_run["forward"],
                    "sim_steps_per_s": steps / s_run["forward"], "speedup_vs_numpy_loop": numpy_full_s / s_run["forward"],
                    "max_abs_cost_diff_vs_single": float(abs(s_forward(gains, sdth, sdb, sweight) - forward(gains, dth, db))),
                    "max_abs_gradient_diff_vs_single": float(jnp.max(jnp.abs(s_backward(gains, sdth, sdb, sweight) - backward(gains, dth, db)))),
                    "reverse_mode_gradient": {"compile_s": s_compile["reverse"], "run_s": s_run["reverse"],
-                                             "ratio_to_forward": s_run["reverse"] / s_run["forward"],
+                                             "ratio_to_forward": paired_ratio(s_rounds, "reverse", "forward"),
+                                             "ratio_of_best_runs": s_run["reverse"] / s_run["forward"],
+                                             "per_round_ratios": [r["reverse"] / r["forward"] for r in s_rounds],
                                              "checkpoint": GRADIENT_CHECKPOINT},
                    "note": "the 121 cells split over one XLA CPU device per core by jax.shard_map (padded to a multiple, weight 0); the NumPy loop is single-threaded"}
     report = {
@@ -166,11 +170,13 @@ def main():
         "numpy_per_step_loop": {"us_per_step": numpy_us, "extrapolated_full_surface_s": numpy_full_s,
                                 "note": f"timed on {picks} cells x {subset_s} s (best of 3), extrapolated linearly"},
         "speedup_vs_numpy_loop": numpy_full_s / f_run,
-        "reverse_mode_gradient": {"compile_s": b_compile, "run_s": b_run, "ratio_to_forward": b_run / f_run,
+        "reverse_mode_gradient": {"compile_s": b_compile, "run_s": b_run, "ratio_to_forward": paired_ratio(rounds, "reverse", "forward"),
+                                  "ratio_of_best_runs": b_run / f_run, "per_round_ratios": [r["reverse"] / r["forward"] for r in rounds],
                                   "wrt": "(gamma, K_r, eta_a, eta_b) of the surface-mean RMSEx + 0.1 RMSu",
                                   "checkpoint": GRADIENT_CHECKPOINT,
-                                  "timing": "forward, reverse and forward-mode runs interleaved, best of 4 each"},
-        "forward_mode_gradient": {"compile_s": j_compile, "run_s": j_run, "ratio_to_forward": j_run / f_run,
+                                  "timing": f"forward, reverse and forward-mode runs interleaved, {ROUNDS} rounds; run_s is the best "
+                                            "run, ratio_to_forward the median over rounds of the ratio within a round"},
+        "forward_mode_gradient": {"compile_s": j_compile, "run_s": j_run, "ratio_to_forward": paired_ratio(rounds, "forward_mode", "forward"),
                                   "max_abs_diff_vs_reverse": grad_agreement,
                                   "note": "jax.jacfwd: 4 tangents carried through one pass; the cheaper choice for a few gains"},
         "sharded": sharded,
@@ -181,8 +187,10 @@ def main():
     Path(args.out).write_text(json.dumps(report, indent=1))
     print(f"forward: compile {f_compile:.1f} s, run {f_run:.3f} s, {steps / f_run:,.0f} sim-steps/s, "
           f"{report['speedup_vs_numpy_loop']:.0f}x the NumPy per-step loop ({numpy_us:.1f} us/step)")
-    print(f"reverse-mode gradient: run {b_run:.3f} s = {b_run / f_run:.2f}x the forward run (compile {b_compile:.1f} s)")
-    print(f"forward-mode gradient: run {j_run:.3f} s = {j_run / f_run:.2f}x the forward run (max |diff| {grad_agreement:.1e})")
+    print(f"reverse-mode gradient: run {b_run:.3f} s = {report['reverse_mode_gradient']['ratio_to_forward']:.2f}x the forward run "
+          f"(median of per-round ratios {[round(x, 2) for x in report['reverse_mode_gradient']['per_round_ratios']]}; compile {b_compile:.1f} s)")
+    print(f"forward-mode gradient: run {j_run:.3f} s = {report['forward_mode_gradient']['ratio_to_forward']:.2f}x the forward run "
+          f"(max |diff| {grad_agreement:.1e})")
     if sharded:
         print(f"sharded over {sharded['devices']} devices: run {sharded['run_s']:.3f} s, {sharded['speedup_vs_numpy_loop']:.0f}x the "
               f"NumPy loop; reverse-mode {sharded['reverse_mode_gradient']['ratio_to_forward']:.2f}x its forward")

@@ -16,7 +16,10 @@ import platform
 import time
 from pathlib import Path
 
-import jax
+# Expose every CPU core as a JAX device so the sharded row can use them (set before importing jax).
+os.environ.setdefault("XLA_FLAGS", f"--xla_force_host_platform_device_count={os.cpu_count()}")
+
+import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp  # noqa: E402
@@ -24,7 +27,8 @@ import numpy as np  # noqa: E402
 
 from qpclbf_jax.experiments import load_scenario  # noqa: E402
 from qpclbf_jax.experiments._build import build_controller, build_plant, build_reference  # noqa: E402
-from qpclbf_jax.experiments._ch3 import sweep_members  # noqa: E402
+from qpclbf_jax.experiments._ch3 import sweep_member, sweep_members  # noqa: E402
+from qpclbf_jax.sweep import sharded_map  # noqa: E402
 
 
 # ------------------------------------------------------------------------------------------- NumPy reference
@@ -159,6 +163,29 @@ def main():
     rate = members * steps / run
     print(f"QP-IRCLF sweep: {members} members x {steps} steps; first call (compile + run) {first:.1f} s, "
           f"run {run:.1f} s -> compile ~{first - run:.1f} s, {rate:,.0f} sim-steps/s; falls: {int(np.sum(out['fell']))}/{members}")
+    sharded = {}
+    if len(jax.devices()) > 1:
+        # The same members split over every local device (one per core) by `qpclbf_jax.sweep.sharded_map`.
+        member = sweep_member(plant, controller, x0, plant, t_final=args.t_final, dt=1e-3)
+        member_fn = lambda dp: member(*dp)  # one object, so the second call reuses the compiled program
+        D, P = (a.reshape(-1) for a in np.meshgrid(unc, pushes, indexing="ij"))
+        t0 = time.perf_counter()
+        s_out = jax.block_until_ready(sharded_map(member_fn, (jnp.asarray(D), jnp.asarray(P))))
+        s_first = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        s_out = jax.block_until_ready(sharded_map(member_fn, (jnp.asarray(D + 1e-9), jnp.asarray(P))))
+        s_run = time.perf_counter() - t0
+        s_fell = int(np.sum(np.asarray(s_out["fell"])))
+        # Compared on the members that stand in both runs: after a fall the motion is chaotic, and the last-bit
+        # differences of a different batch split (XLA may order a reduction differently) grow without bound.
+        standing = ~(np.asarray(out["fell"]).reshape(-1) | np.asarray(s_out["fell"]).reshape(-1))
+        s_diff = max(float(np.max(np.abs(np.asarray(out[k], float).reshape(-1) - np.asarray(s_out[k], float).reshape(-1))[standing],
+                                  initial=0.0)) for k in out)
+        print(f"sharded over {len(jax.devices())} devices: first call {s_first:.1f} s, run {s_run:.1f} s, "
+              f"{members * steps / s_run:,.0f} sim-steps/s; falls {s_fell}/{members}; max |diff| vs one device on the members that stand {s_diff:.1e}")
+        sharded = {"devices": len(jax.devices()), "first_call_s": s_first, "run_s": s_run, "sim_steps_per_s": members * steps / s_run,
+                   "falls": s_fell, "same_members_fell": bool(np.array_equal(np.asarray(out["fell"]).reshape(-1), np.asarray(s_out["fell"]).reshape(-1))),
+                   "max_abs_diff_vs_single_device_standing_members": s_diff}
     t0 = time.perf_counter()
     for i in range(args.numpy_members):
         numpy_qp_irclf(args.numpy_seconds, delta=0.4, push=30.0)
@@ -167,7 +194,7 @@ def main():
     print(f"NumPy per-step loop: {np_rate:,.0f} sim-steps/s ({args.numpy_members} member(s) x {args.numpy_seconds} s simulated); "
           f"extrapolated sweep time {members * steps / np_rate:,.0f} s")
     print(f"speed-up (vmapped run vs NumPy loop, same machine): {rate / np_rate:,.0f}x; including compile: "
-          f"{members * steps / first / np_rate:,.0f}x")
+          f"{members * steps / first / np_rate:,.0f}x" + (f"; sharded: {sharded['sim_steps_per_s'] / np_rate:,.0f}x" if sharded else ""))
     report = {
         "benchmark": "Ch.3 QP-IRCLF foot-leg uncertainty x push sweep (scenario ch3-sweep-foot-leg, variant 1)",
         "members": members, "grid": f"{unc.size} uncertainty levels x {pushes.size} pushes", "t_final": args.t_final, "dt": 1e-3,
@@ -178,6 +205,9 @@ def main():
                                 "note": f"{args.numpy_members} member(s) x {args.numpy_seconds} s simulated, extrapolated linearly"},
         "speedup_vs_numpy_loop": rate / np_rate,
         "speedup_incl_compile": members * steps / first / np_rate,
+        "sharded": ({**sharded, "speedup_vs_numpy_loop": sharded["sim_steps_per_s"] / np_rate,
+                     "note": "the members split over one XLA CPU device per core; the NumPy loop is single-threaded"}
+                    if sharded else {}),
         "environment": {"jax": jax.__version__, "device": str(jax.devices()[0]), "python": platform.python_version(),
                         "cpu_count": os.cpu_count(), "date": time.strftime("%Y-%m-%d")},
     }

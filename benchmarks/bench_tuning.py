@@ -29,7 +29,7 @@ from qpclbf_jax.sim import SinusoidReference, simulate  # noqa: E402
 from qpclbf_jax.sweep import grid_sweep  # noqa: E402
 from qpclbf_jax.tuning import ClosedLoopCost, scenario_cell_cost, worst_case_search  # noqa: E402
 
-from _timing import timed_side_by_side  # noqa: E402  (benchmarks/, the script's folder)
+from _timing import paired_ratio, timed_side_by_side  # noqa: E402  (benchmarks/, the script's folder)
 
 
 def arclf():
@@ -106,17 +106,24 @@ def gradient_ratio(t_final, n):
 
     gains = jnp.array([2.0, 1.2, 1.0, 1.0])
     modes = {"no checkpointing": False, "checkpointed blocks of 100 steps": "block", "checkpointed steps": "step"}
-    fns = {"forward": jax.jit(surface_cost)}
-    fns.update({key: jax.jit(jax.grad(functools.partial(surface_cost, checkpoint=mode))) for key, mode in modes.items()})
-    compile_s, best = timed_side_by_side(fns, (gains,), rounds=4)
+    forward = jax.jit(surface_cost)
     out = {}
     for key, mode in modes.items():
+        # Each gradient is paired with the forward run on its own: the GB-sized tape of the uncheckpointed
+        # gradient would otherwise disturb (page faults, memory pressure) the runs interleaved with it.
+        fns = {"forward": forward, key: jax.jit(jax.grad(functools.partial(surface_cost, checkpoint=mode)))}
+        compile_s, best, rounds = timed_side_by_side(fns, (gains,), rounds=3 if mode is False else 6)
+        ratios = [r[key] / r["forward"] for r in rounds]
         out[key] = {"checkpoint": mode, "forward_run_s": best["forward"], "forward_compile_s": compile_s["forward"],
                     "gradient_run_s": best[key], "gradient_compile_s": compile_s[key],
-                    "ratio_gradient_to_forward": best[key] / best["forward"]}
-        print(f"gradient/forward ({key}): {best[key]:.3f} s / {best['forward']:.3f} s = {best[key] / best['forward']:.2f}x")
+                    "ratio_gradient_to_forward": paired_ratio(rounds, key, "forward"),
+                    "ratio_of_best_runs": best[key] / best["forward"], "per_round_ratios": ratios}
+        print(f"gradient/forward ({key}): best {best[key]:.3f} s / {best['forward']:.3f} s; median of the per-round ratios "
+              f"{out[key]['ratio_gradient_to_forward']:.2f}x (rounds: {', '.join(f'{x:.2f}' for x in ratios)})")
     cost = f"mean over {n}x{n} Δθ×Δb cells of RMSEx + 0.1 RMSu, QP-ARCLF, {t_final} s at 1 kHz ({n * n * steps:,} steps)"
-    return {"cost": cost, "wrt": "(gamma, K_r, eta_a, eta_b)", "timing": "compiled first, then run in turn, best of 4 each",
+    return {"cost": cost, "wrt": "(gamma, K_r, eta_a, eta_b)", "timing": "each gradient compiled with the forward run, then the two run in turn (6 rounds; 3 without "
+                      "checkpointing); run times are the best of each, ratios the median over rounds of the ratio within a round "
+                      "(the machine's speed drifts by up to 40 % over minutes)",
             "results": out}
 
 

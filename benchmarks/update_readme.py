@@ -69,6 +69,11 @@ def rows():
                    f"{1 / ch3['dt']:g} Hz, float64 | run {j['run_s']:.1f} s (compile ~{j['compile_s_estimate']:.0f} s), "
                    f"{j['sim_steps_per_s'] / 1e6:.2f} M sim-steps/s | **{ch3['speedup_vs_numpy_loop']:.0f}×** the NumPy per-step loop "
                    f"({ch3['numpy_per_step_loop']['note']}) | {ch3['environment']['device']}, {ch3['environment']['cpu_count']} cores |")
+        s = ch3.get("sharded") or {}
+        if s:
+            out.append(f"| Ch.3 QP-IRCLF foot-leg sweep, same members, sharded over {s['devices']} devices | run {s['run_s']:.1f} s, "
+                       f"{s['sim_steps_per_s'] / 1e6:.2f} M sim-steps/s; falls {s['falls']} (same members: {s['same_members_fell']}) | "
+                       f"**{s['speedup_vs_numpy_loop']:.0f}×** the single-threaded NumPy loop | cpu, {ch3['environment']['cpu_count']} cores |")
     ch5 = _load("ch5_sweep.json")
     if ch5 and not ch5.get("quick"):
         for r in ch5.get("rows", []):

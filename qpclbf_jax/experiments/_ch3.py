@@ -337,6 +337,14 @@ def sweep_members(plant, controller, x0, reference_model, uncertainties, pushes,
 
 def _sweep_members_impl(plant, controller, x0, reference_model, deltas, pushes, noise, t_final, dt, push_start, push_duration,
                         save_every, kind):
+    member = sweep_member(plant, controller, x0, reference_model, noise=noise, t_final=t_final, dt=dt, push_start=push_start,
+                          push_duration=push_duration, save_every=save_every, kind=kind)
+    return jax.vmap(member)(deltas, pushes)
+
+
+def sweep_member(plant, controller, x0, reference_model, *, t_final, dt, push_start=(30.0, 60.0), push_duration=0.1,
+                 noise=None, save_every=10, kind="augmented"):
+    """One member of `sweep_members` as a function `(delta, push) -> outcomes` (for `vmap` or `sweep.sharded_map`)."""
     n, l = plant.num_dof, plant.num_passive
 
     def member(delta, push):
@@ -347,7 +355,7 @@ def _sweep_members_impl(plant, controller, x0, reference_model, deltas, pushes, 
         traj = simulate(plant, ctrl, x0, t_final=t_final, dt=dt, disturbance=dist, measurement_noise=noise, save_every=save_every)
         return run_metrics(plant, model, traj, kind)
 
-    return jax.vmap(member)(deltas, pushes)
+    return member
 
 
 def _filter_jit(fn):
