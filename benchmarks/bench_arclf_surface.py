@@ -40,8 +40,8 @@ from _timing import paired_ratio, timed_side_by_side  # noqa: E402  (benchmarks/
 # (twice as much) reverse; measured 2026-12-15 (unroll 4: 37.6 ms, 1: 32.2 ms per simulated second).
 UNROLL = 1
 SAVE_EVERY = None  # None: 100 saved samples per run (metrics use every sample either way)
-GRADIENT_CHECKPOINT = "step"
-ROUNDS = 6  # interleaved rounds of forward / gradient runs (see _timing.timed_side_by_side)  # simulate(checkpoint="step"): the fastest reverse mode on CPU (see its docstring)
+GRADIENT_CHECKPOINT = "step"  # simulate(checkpoint="step"): the fastest reverse mode on CPU (see its docstring)
+ROUNDS = 6  # interleaved rounds of forward / gradient runs (see _timing.timed_side_by_side)
 
 
 def build(t_final, dt, n):
