@@ -13,6 +13,7 @@ import functools
 import json
 import os
 import platform
+import statistics
 import time
 from pathlib import Path
 
@@ -121,17 +122,17 @@ def main():
     args = parser.parse_args()
     t_final, dt, n = (5.0, 1e-3, 5) if args.quick else (30.0, 1e-3, 11)
     steps = n * n * int(round(t_final / dt))
-    # NumPy per-step loop of the same controller on a subset, extrapolated.
+    # NumPy per-step loop of the same controller on a subset, extrapolated; timed in every round of the JAX runs.
     subset_s, picks = (0.5, 2) if args.quick else (2.0, 3)
     grid = np.linspace(-0.5, 0.5, n)
-    numpy_rounds = []  # best of 3, as the JAX runs are best of 4: both sides get the machine's quiet moments
-    for _ in range(3):
-        start = time.perf_counter()
+    subset_steps = picks * round(subset_s / dt)
+
+    def numpy_subset():
         for a, b in [(grid[0], grid[0]), (grid[n // 2], grid[n // 2]), (grid[-1], grid[0])][:picks]:
             numpy_arclf_loop(((1 + a), -(1 + a)), 1 + b, theta0=(1.0, -1.0), t_final=subset_s, dt=dt)
-        numpy_rounds.append(time.perf_counter() - start)
-    numpy_us = min(numpy_rounds) / (picks * subset_s / dt) * 1e6
-    numpy_full_s = numpy_us * 1e-6 * steps
+
+    numpy_subset()  # warm-up (imports, allocator) outside the timed rounds
+    extrapolate = steps / subset_steps  # NumPy seconds for the whole surface, per second of the subset
     surface_cost, (dth, db) = build(t_final, dt, n)
     gains = jnp.array([2.0, 1.2, 1.0, 1.0])
     forward = jax.jit(surface_cost)
@@ -139,7 +140,10 @@ def main():
     # Forward-mode alternative for few parameters: 4 tangents in one vmapped pass (same gradient).
     forward_mode = jax.jit(jax.jacfwd(surface_cost))
     compile_s, run_s, rounds = timed_side_by_side({"forward": forward, "reverse": backward, "forward_mode": forward_mode},
-                                                  (gains, dth, db), rounds=ROUNDS)
+                                                  (gains, dth, db), rounds=ROUNDS, python_fns={"numpy_subset": numpy_subset})
+    numpy_us = run_s["numpy_subset"] / subset_steps * 1e6
+    numpy_full_s = numpy_us * 1e-6 * steps
+    speedup_rounds = [r["numpy_subset"] * extrapolate / r["forward"] for r in rounds]
     f_compile, f_run = compile_s["forward"], run_s["forward"]
     b_compile, b_run = compile_s["reverse"], run_s["reverse"]
     j_compile, j_run = compile_s["forward_mode"], run_s["forward_mode"]
@@ -152,9 +156,11 @@ def main():
         s_forward = jax.jit(sharded_cost)
         s_backward = jax.jit(jax.grad(lambda g, a, b, w: sharded_cost(g, a, b, w, checkpoint=GRADIENT_CHECKPOINT)))
         s_compile, s_run, s_rounds = timed_side_by_side({"forward": s_forward, "reverse": s_backward}, (gains, sdth, sdb, sweight),
-                                                        rounds=ROUNDS)
+                                                        rounds=ROUNDS, python_fns={"numpy_subset": numpy_subset})
+        s_speedup_rounds = [r["numpy_subset"] * extrapolate / r["forward"] for r in s_rounds]
         sharded = {"devices": len(jax.devices()), "compile_s": s_compile["forward"], "run_s": s_run["forward"],
-                   "sim_steps_per_s": steps / s_run["forward"], "speedup_vs_numpy_loop": numpy_full_s / s_run["forward"],
+                   "sim_steps_per_s": steps / s_run["forward"], "speedup_vs_numpy_loop": statistics.median(s_speedup_rounds),
+                   "speedup_per_round": s_speedup_rounds, "speedup_of_best_runs": s_run["numpy_subset"] * extrapolate / s_run["forward"],
                    "max_abs_cost_diff_vs_single": float(abs(s_forward(gains, sdth, sdb, sweight) - forward(gains, dth, db))),
                    "max_abs_gradient_diff_vs_single": float(jnp.max(jnp.abs(s_backward(gains, sdth, sdb, sweight) - backward(gains, dth, db)))),
                    "reverse_mode_gradient": {"compile_s": s_compile["reverse"], "run_s": s_run["reverse"],
@@ -168,8 +174,12 @@ def main():
         "grid": f"{n}x{n}", "t_final": t_final, "dt": dt, "sim_steps": steps, "dtype": "float64", "unroll": UNROLL,
         "jax_forward": {"compile_s": f_compile, "run_s": f_run, "sim_steps_per_s": steps / f_run},
         "numpy_per_step_loop": {"us_per_step": numpy_us, "extrapolated_full_surface_s": numpy_full_s,
-                                "note": f"timed on {picks} cells x {subset_s} s (best of 3), extrapolated linearly"},
-        "speedup_vs_numpy_loop": numpy_full_s / f_run,
+                                "note": f"timed on {picks} cells x {subset_s} s in every round of the JAX runs (best run shown), "
+                                        "extrapolated linearly"},
+        "speedup_vs_numpy_loop": statistics.median(speedup_rounds),
+        "speedup_per_round": speedup_rounds,
+        "speedup_of_best_runs": numpy_full_s / f_run,
+        "speedup_timing": f"median over {ROUNDS} rounds of (NumPy subset time x {extrapolate:.0f}) / (JAX forward time), both from the same round",
         "reverse_mode_gradient": {"compile_s": b_compile, "run_s": b_run, "ratio_to_forward": paired_ratio(rounds, "reverse", "forward"),
                                   "ratio_of_best_runs": b_run / f_run, "per_round_ratios": [r["reverse"] / r["forward"] for r in rounds],
                                   "wrt": "(gamma, K_r, eta_a, eta_b) of the surface-mean RMSEx + 0.1 RMSu",

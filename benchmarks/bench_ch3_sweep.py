@@ -152,14 +152,26 @@ def main():
     steps = round(args.t_final / 1e-3)
     x0 = jnp.asarray(scenario.simulation["x0"])
     print(f"device {jax.devices()[0]}, jax {jax.__version__}, python {platform.python_version()}, float64")
+    numpy_steps = args.numpy_members * round(args.numpy_seconds / 1e-3)
+
+    def numpy_rate():
+        """Sim-steps/s of the NumPy loop, timed now: it brackets each JAX run (the machine drifts by 40 % over minutes)."""
+        start = time.perf_counter()
+        for _ in range(args.numpy_members):
+            numpy_qp_irclf(args.numpy_seconds, delta=0.4, push=30.0)
+        return numpy_steps / (time.perf_counter() - start)
+
+    numpy_rate()  # warm-up
     t0 = time.perf_counter()
     out = sweep_members(plant, controller, x0, plant, unc, pushes, t_final=args.t_final, dt=1e-3)
     jax.block_until_ready(out)
     first = time.perf_counter() - t0
+    np_before = numpy_rate()
     t0 = time.perf_counter()
     out = sweep_members(plant, controller, x0, plant, unc + 1e-9, pushes, t_final=args.t_final, dt=1e-3)
     jax.block_until_ready(out)
     run = time.perf_counter() - t0
+    np_after = numpy_rate()
     rate = members * steps / run
     print(f"QP-IRCLF sweep: {members} members x {steps} steps; first call (compile + run) {first:.1f} s, "
           f"run {run:.1f} s -> compile ~{first - run:.1f} s, {rate:,.0f} sim-steps/s; falls: {int(np.sum(out['fell']))}/{members}")
@@ -172,9 +184,12 @@ def main():
         t0 = time.perf_counter()
         s_out = jax.block_until_ready(sharded_map(member_fn, (jnp.asarray(D), jnp.asarray(P))))
         s_first = time.perf_counter() - t0
+        s_np_before = numpy_rate()
         t0 = time.perf_counter()
         s_out = jax.block_until_ready(sharded_map(member_fn, (jnp.asarray(D + 1e-9), jnp.asarray(P))))
         s_run = time.perf_counter() - t0
+        s_np_after = numpy_rate()
+        s_np_rate = 0.5 * (s_np_before + s_np_after)
         s_fell = int(np.sum(np.asarray(s_out["fell"])))
         # Compared on the members that stand in both runs: after a fall the motion is chaotic, and the last-bit
         # differences of a different batch split (XLA may order a reduction differently) grow without bound.
@@ -184,29 +199,29 @@ def main():
         print(f"sharded over {len(jax.devices())} devices: first call {s_first:.1f} s, run {s_run:.1f} s, "
               f"{members * steps / s_run:,.0f} sim-steps/s; falls {s_fell}/{members}; max |diff| vs one device on the members that stand {s_diff:.1e}")
         sharded = {"devices": len(jax.devices()), "first_call_s": s_first, "run_s": s_run, "sim_steps_per_s": members * steps / s_run,
+                   "numpy_sim_steps_per_s_before_after": [s_np_before, s_np_after],
+                   "speedup_vs_numpy_loop": members * steps / s_run / s_np_rate,
                    "falls": s_fell, "same_members_fell": bool(np.array_equal(np.asarray(out["fell"]).reshape(-1), np.asarray(s_out["fell"]).reshape(-1))),
                    "max_abs_diff_vs_single_device_standing_members": s_diff}
-    t0 = time.perf_counter()
-    for i in range(args.numpy_members):
-        numpy_qp_irclf(args.numpy_seconds, delta=0.4, push=30.0)
-    np_time = time.perf_counter() - t0
-    np_rate = args.numpy_members * round(args.numpy_seconds / 1e-3) / np_time
+    np_rate = 0.5 * (np_before + np_after)
     print(f"NumPy per-step loop: {np_rate:,.0f} sim-steps/s ({args.numpy_members} member(s) x {args.numpy_seconds} s simulated); "
           f"extrapolated sweep time {members * steps / np_rate:,.0f} s")
     print(f"speed-up (vmapped run vs NumPy loop, same machine): {rate / np_rate:,.0f}x; including compile: "
-          f"{members * steps / first / np_rate:,.0f}x" + (f"; sharded: {sharded['sim_steps_per_s'] / np_rate:,.0f}x" if sharded else ""))
+          f"{members * steps / first / np_rate:,.0f}x" + (f"; sharded: {sharded['speedup_vs_numpy_loop']:,.0f}x" if sharded else ""))
     report = {
         "benchmark": "Ch.3 QP-IRCLF foot-leg uncertainty x push sweep (scenario ch3-sweep-foot-leg, variant 1)",
         "members": members, "grid": f"{unc.size} uncertainty levels x {pushes.size} pushes", "t_final": args.t_final, "dt": 1e-3,
         "sim_steps": members * steps, "dtype": "float64", "quick": args.quick,
         "jax": {"first_call_s": first, "run_s": run, "compile_s_estimate": first - run, "sim_steps_per_s": rate,
                 "falls": int(np.sum(out["fell"]))},
-        "numpy_per_step_loop": {"sim_steps_per_s": np_rate, "extrapolated_sweep_s": members * steps / np_rate,
-                                "note": f"{args.numpy_members} member(s) x {args.numpy_seconds} s simulated, extrapolated linearly"},
+        "numpy_per_step_loop": {"sim_steps_per_s": np_rate, "sim_steps_per_s_before_after": [np_before, np_after],
+                                "extrapolated_sweep_s": members * steps / np_rate,
+                                "note": f"{args.numpy_members} member(s) x {args.numpy_seconds} s simulated, timed right before and "
+                                        "right after the JAX run (their mean is used), extrapolated linearly"},
         "speedup_vs_numpy_loop": rate / np_rate,
         "speedup_incl_compile": members * steps / first / np_rate,
-        "sharded": ({**sharded, "speedup_vs_numpy_loop": sharded["sim_steps_per_s"] / np_rate,
-                     "note": "the members split over one XLA CPU device per core; the NumPy loop is single-threaded"}
+        "sharded": ({**sharded, "note": "the members split over one XLA CPU device per core; the NumPy loop is single-threaded "
+                                        "and timed right before and after the sharded run"}
                     if sharded else {}),
         "environment": {"jax": jax.__version__, "device": str(jax.devices()[0]), "python": platform.python_version(),
                         "cpu_count": os.cpu_count(), "date": time.strftime("%Y-%m-%d")},
