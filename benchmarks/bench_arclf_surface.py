@@ -27,15 +27,13 @@ jax.config.update("jax_enable_x64", True)
 import equinox as eqx  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
+from _timing import paired_ratio, timed_side_by_side  # noqa: E402  (benchmarks/, the script's folder)
 
 from qpclbf_jax.certificates import rapid_exponential_clf  # noqa: E402
 from qpclbf_jax.controllers import QPARCLF  # noqa: E402
 from qpclbf_jax.plants import InvertedPendulum  # noqa: E402
 from qpclbf_jax.sim import SinusoidReference, simulate  # noqa: E402
 from qpclbf_jax.testing import numpy_arclf_loop  # noqa: E402
-
-from _timing import paired_ratio, timed_side_by_side  # noqa: E402  (benchmarks/, the script's folder)
-
 
 # simulate(unroll=1): unrolling the inner scan makes this closed loop slower on CPU, forward and
 # (twice as much) reverse; measured 2026-12-15 (unroll 4: 37.6 ms, 1: 32.2 ms per simulated second).

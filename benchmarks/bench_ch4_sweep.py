@@ -26,13 +26,12 @@ jax.config.update("jax_enable_x64", True)
 import equinox as eqx  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
+from _numpy_ch4 import flexible_joint_parameters, numpy_proposed, parameters_of  # noqa: E402  (benchmarks/, the script's folder)
 
 from qpclbf_jax.experiments._build import build_controller, build_plant, build_reference  # noqa: E402
 from qpclbf_jax.experiments._ch4 import ScaledDisturbance, table_metrics  # noqa: E402
 from qpclbf_jax.experiments._schema import load_scenario  # noqa: E402
 from qpclbf_jax.sim import SinusoidDisturbance, simulate  # noqa: E402
-
-from _numpy_ch4 import flexible_joint_parameters, numpy_proposed, parameters_of  # noqa: E402  (benchmarks/, the script's folder)
 
 
 def make_sweep(controller, plant, t_final, dt):
@@ -73,15 +72,21 @@ def numpy_baseline(
     u_max=1000.0,
     w=(1e4, 1e4, 1.0),
 ):
-    """Per-step NumPy loop of QP-CLBF/FL (spec §12 closed forms, 3-variable QP by active-set enumeration, RK4, ZOH)."""
+    """Per-step NumPy loop of QP-CLBF/FL (spec §12 closed forms, 3-variable QP by active-set enumeration, RK4, ZOH).
+
+    Returns `(rms_e1, fallbacks)`: `fallbacks` counts the samples where no active set passed the tolerance tests
+    (ill-conditioned first samples); the loop then applies v = 0, and the benchmark reports the count with its timing.
+    """
     In, Jn, mn, Kn = (v / (1 + delta) for v in (I, J, mgl, K))
     F = np.diag(np.ones(3), 1)
     G = np.array([0.0, 0.0, 0.0, 1.0])
     H = np.diag(2 * np.asarray(w))
     Hinv = np.linalg.inv(H)
     subsets = [list(s) for k in range(4) for s in itertools.combinations(range(5), k)]
+    fallbacks = 0
 
     def qp(A, b):
+        nonlocal fallbacks
         best = None
         for S in subsets:
             if S:
@@ -98,7 +103,10 @@ def numpy_baseline(
                 cost = z @ H @ z
                 if best is None or cost < best[0]:
                     best = (cost, z)
-        return best[1] if best is not None else np.zeros(3)
+        if best is None:
+            fallbacks += 1
+            return np.zeros(3)
+        return best[1]
 
     def field(t, x, u):
         q1, q2, q1d, q2d = x
@@ -136,7 +144,7 @@ def numpy_baseline(
         k3 = field(t + dt / 2, x + dt / 2 * k2, u)
         k4 = field(t + dt, x + dt * k3, u)
         x = x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-    return np.sqrt(sum_e2 / steps)
+    return np.sqrt(sum_e2 / steps), fallbacks
 
 
 def main():
@@ -193,11 +201,12 @@ def main():
         else:
             continue
         np_members = [(0.4, 1.0), (0.0, 0.0), (0.9, 2.25)][: args.numpy_members]
-        np_s = float("inf")
+        np_s, np_fallbacks = float("inf"), 0
         for _ in range(2):
             t0 = time.perf_counter()
             for delta, scale in np_members:
-                numpy_loop(delta, scale)
+                result = numpy_loop(delta, scale)
+                np_fallbacks += result[1] if isinstance(result, tuple) else 0
             np_s = min(np_s, time.perf_counter() - t0)
         np_steps = len(np_members) * round(args.numpy_t_final / args.dt)
         np_rate = np_steps / np_s
@@ -206,6 +215,7 @@ def main():
             numpy_steps_measured=np_steps,
             numpy_seconds=np_s,
             numpy_steps_per_s=np_rate,
+            numpy_qp_fallback_samples=np_fallbacks // 2,  # per pass: samples where the baseline loop's enumeration found no set
             numpy_extrapolated_s=de.size * steps / np_rate,
             ratio_vs_numpy=(de.size * steps / np_rate) / run_s,
             ratio_vs_numpy_including_compile=(de.size * steps / np_rate) / (run_s + compile_s),

@@ -20,6 +20,7 @@ jax.config.update("jax_enable_x64", True)
 import equinox as eqx  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
+from _timing import paired_ratio, timed_side_by_side  # noqa: E402  (benchmarks/, the script's folder)
 
 from qpclbf_jax.certificates import rapid_exponential_clf  # noqa: E402
 from qpclbf_jax.controllers import QPARCLF  # noqa: E402
@@ -28,8 +29,6 @@ from qpclbf_jax.plants import InvertedPendulum  # noqa: E402
 from qpclbf_jax.sim import SinusoidReference, simulate  # noqa: E402
 from qpclbf_jax.sweep import grid_sweep  # noqa: E402
 from qpclbf_jax.tuning import ClosedLoopCost, scenario_cell_cost, worst_case_search  # noqa: E402
-
-from _timing import paired_ratio, timed_side_by_side  # noqa: E402  (benchmarks/, the script's folder)
 
 
 def arclf():

@@ -52,10 +52,13 @@ def rows():
         ck = f" (checkpoint={g['checkpoint']!r})" if g.get("checkpoint") else ""
         grads = f"reverse-mode gradient{ck} {g['ratio_to_forward']:.1f}× the forward run" + (
             f", forward-mode (jacfwd, 4 gains) {fm['ratio_to_forward']:.1f}×" if fm else "")
+        per_round = arclf.get("speedup_per_round")
+        rounds = (f"; ratios are medians of {len(per_round)} rounds timing both sides, speed-up "
+                  f"{min(per_round):.0f}–{max(per_round):.0f}× by round") if per_round else ""
         out.append(f"| QP-ARCLF {arclf['grid']} surface, {arclf['t_final']:g} s at {1 / arclf['dt']:g} Hz, float64 | "
                    f"run {f['run_s']:.2f} s (compile {f['compile_s']:.1f} s), {f['sim_steps_per_s'] / 1e6:.2f} M sim-steps/s | "
                    f"**{arclf['speedup_vs_numpy_loop']:.0f}×** the NumPy per-step loop "
-                   f"({arclf['numpy_per_step_loop']['us_per_step']:.0f} µs/step); {grads} | {where} |")
+                   f"({arclf['numpy_per_step_loop']['us_per_step']:.0f} µs/step{rounds}); {grads} | {where} |")
         sh = arclf.get("sharded")
         if sh:
             out.append(f"| QP-ARCLF {arclf['grid']} surface, float64 sharded over {sh['devices']} devices | "

@@ -3,8 +3,6 @@
 import pathlib
 import re
 
-import pytest
-
 README = pathlib.Path(__file__).parent.parent / "README.md"
 
 

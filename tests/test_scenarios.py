@@ -3,9 +3,9 @@
 import json
 import subprocess
 import sys
-import tomllib
 
 import pytest
+import tomllib
 
 from qpclbf_jax.experiments import available_scenarios, load_scenario, parse_scenario
 from qpclbf_jax.experiments._schema import SCENARIO_DIR

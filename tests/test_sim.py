@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 import qpclbf_jax as qj
-from qpclbf_jax.plants import InvertedPendulum
 from qpclbf_jax.certificates import rapid_exponential_clf
+from qpclbf_jax.plants import InvertedPendulum
 from qpclbf_jax.sim import RectangularPush, SinusoidReference, simulate
 from qpclbf_jax.testing import numpy_baseline_loop
 

@@ -37,7 +37,6 @@ from ..qp import ActiveSetQP, solve_qp
 from ..sim._signals import AbstractReference
 from ._base import AbstractController, Diagnostics
 
-
 # Every row of (3.41) carries its own relaxation variable, so the QP is always feasible and small (1 + 2 n_a
 # variables and rows: 8 candidate active sets for one active coordinate). Trying them all at once is branch-free
 # under vmap, where the dual method's loop runs until the slowest member of the batch has finished.

@@ -254,7 +254,8 @@ def run_table(scenario, out_dir: Path, progress):
 
 def plot_ch3(scenario, plant, model, reference, trajectories, out_dir: Path) -> list[str]:
     """Thesis-style figures: Fig. 3.3 / 3.6 (states, quasi-static trajectories, phase portrait, torque) and
-    Fig. 3.4 (K_r with its bound (3.36), ξ vs ξ̂)."""
+    Fig. 3.4 (K_r with its bound (3.36), ξ vs ξ̂).
+    """
     import matplotlib
 
     matplotlib.use("Agg", force=False)

@@ -95,7 +95,8 @@ def _split_point(point):
 @register_runner("surface")
 def run_surface(scenario, out_dir: Path, progress: Progress):
     """The surface runner: every variant over the sweep grid (plant uncertainty, controller gains,
-    disturbance parameters), one vmapped call per variant."""
+    disturbance parameters), one vmapped call per variant.
+    """
     plant0, model = build_plant(scenario.plant), build_plant(scenario.model)
     reference = build_reference(scenario.reference)
     kwargs = simulate_kwargs(scenario.simulation)

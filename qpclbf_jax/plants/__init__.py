@@ -1,14 +1,14 @@
 """Plants of the thesis: each one a pure `equinox.Module` with traced parameters."""
 
 from ._base import AbstractPlant as AbstractPlant, AbstractSecondOrderPlant as AbstractSecondOrderPlant
-from ._pendulum import InvertedPendulum as InvertedPendulum
-from ._underactuated import AbstractUnderactuatedPlant as AbstractUnderactuatedPlant
-from ._foot_leg import FootLeg as FootLeg
 from ._crane import OverheadCrane as OverheadCrane
-from ._mass_damper import AbstractIsolatedPlant as AbstractIsolatedPlant, MassDamper as MassDamper
-from ._underwater_vehicle import UnderwaterVehicle as UnderwaterVehicle
 from ._flexible_joint import (
     AbstractSeriesElasticChain as AbstractSeriesElasticChain,
     DoubleFlexibleJoint as DoubleFlexibleJoint,
     FlexibleJoint as FlexibleJoint,
 )
+from ._foot_leg import FootLeg as FootLeg
+from ._mass_damper import AbstractIsolatedPlant as AbstractIsolatedPlant, MassDamper as MassDamper
+from ._pendulum import InvertedPendulum as InvertedPendulum
+from ._underactuated import AbstractUnderactuatedPlant as AbstractUnderactuatedPlant
+from ._underwater_vehicle import UnderwaterVehicle as UnderwaterVehicle
