@@ -89,6 +89,9 @@ def rows():
             ratio = (f"**{r['ratio_vs_numpy']:.0f}×** the NumPy per-step loop of the same controller "
                      f"({r['ratio_vs_numpy_including_compile']:.0f}× incl. compile)") if "ratio_vs_numpy" in r else \
                 "— (no NumPy loop of this controller)"
+            if r.get("numpy_qp_fallback_samples"):
+                ratio += (f"; the NumPy loop's active-set enumeration found no set at {r['numpy_qp_fallback_samples']} of its "
+                          f"{r['numpy_steps_measured']} samples and applied v = 0 there (same work per step, other trajectory)")
             out.append(f"| Ch.4 sweep, {label}, {r['members']} members, {ch4['t_final']:g} s at {1 / ch4['dt']:g} Hz | "
                        f"run {r['run_s']:.2f} s (compile {r['compile_s']:.1f} s), {r['sim_steps_per_s'] / 1e6:.2f} M sim-steps/s | "
                        f"{ratio} | {ch4['device']}, {ch4['cpu_count']} cores |")
