@@ -10,7 +10,7 @@ def timed_side_by_side(fns, args, rounds=4, python_fns=None):
     """Compile each of `fns` on `args`, then run them in turn `rounds` times.
 
     Interleaving makes a ratio between them robust to the slow drifts of a shared machine: its speed
-    here changes by up to 40 % over minutes, so the two runs of one round see the same machine, where
+    here changes by up to 2x over minutes, so the two runs of one round see the same machine, where
     the best runs of each function may come from different phases (see `paired_ratio`).
     `python_fns` (name: zero-argument callable, e.g. a NumPy reference loop) run in the same rounds,
     after the compiled functions, so that a JAX-vs-NumPy ratio is paired as well.

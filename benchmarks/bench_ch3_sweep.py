@@ -155,7 +155,7 @@ def main():
     numpy_steps = args.numpy_members * round(args.numpy_seconds / 1e-3)
 
     def numpy_rate():
-        """Sim-steps/s of the NumPy loop, timed now: it brackets each JAX run (the machine drifts by 40 % over minutes)."""
+        """Sim-steps/s of the NumPy loop, timed now: it brackets each JAX run (the machine drifts by up to 2x over minutes)."""
         start = time.perf_counter()
         for _ in range(args.numpy_members):
             numpy_qp_irclf(args.numpy_seconds, delta=0.4, push=30.0)

@@ -122,7 +122,7 @@ def gradient_ratio(t_final, n):
     cost = f"mean over {n}x{n} Δθ×Δb cells of RMSEx + 0.1 RMSu, QP-ARCLF, {t_final} s at 1 kHz ({n * n * steps:,} steps)"
     return {"cost": cost, "wrt": "(gamma, K_r, eta_a, eta_b)", "timing": "each gradient compiled with the forward run, then the two run in turn (6 rounds; 3 without "
                       "checkpointing); run times are the best of each, ratios the median over rounds of the ratio within a round "
-                      "(the machine's speed drifts by up to 40 % over minutes)",
+                      "(the machine's speed drifts by up to 2x over minutes)",
             "results": out}
 
 
