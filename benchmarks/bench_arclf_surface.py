@@ -29,6 +29,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 from _timing import paired_ratio, timed_side_by_side  # noqa: E402  (benchmarks/, the script's folder)
 
+from qpclbf_jax import compiler_options  # noqa: E402
 from qpclbf_jax.certificates import rapid_exponential_clf  # noqa: E402
 from qpclbf_jax.controllers import QPARCLF  # noqa: E402
 from qpclbf_jax.plants import InvertedPendulum  # noqa: E402
@@ -133,11 +134,16 @@ def main():
     extrapolate = steps / subset_steps  # NumPy seconds for the whole surface, per second of the subset
     surface_cost, (dth, db) = build(t_final, dt, n)
     gains = jnp.array([2.0, 1.2, 1.0, 1.0])
-    forward = jax.jit(surface_cost)
-    backward = jax.jit(jax.grad(lambda g, a, b: surface_cost(g, a, b, checkpoint=GRADIENT_CHECKPOINT)))
+    # The library's compile options (qpclbf_jax.compiler_options(): on CPU, XLA's own emitter for the tiny dots
+    # instead of YNNPACK fusions), as its own jitted entry points use them; XLA's defaults are timed alongside.
+    options = compiler_options()
+    forward = jax.jit(surface_cost, compiler_options=options)
+    forward_xla_defaults = jax.jit(surface_cost)
+    backward = jax.jit(jax.grad(lambda g, a, b: surface_cost(g, a, b, checkpoint=GRADIENT_CHECKPOINT)), compiler_options=options)
     # Forward-mode alternative for few parameters: 4 tangents in one vmapped pass (same gradient).
-    forward_mode = jax.jit(jax.jacfwd(surface_cost))
-    compile_s, run_s, rounds = timed_side_by_side({"forward": forward, "reverse": backward, "forward_mode": forward_mode},
+    forward_mode = jax.jit(jax.jacfwd(surface_cost), compiler_options=options)
+    compile_s, run_s, rounds = timed_side_by_side({"forward": forward, "forward_xla_defaults": forward_xla_defaults,
+                                                   "reverse": backward, "forward_mode": forward_mode},
                                                   (gains, dth, db), rounds=ROUNDS, python_fns={"numpy_subset": numpy_subset})
     numpy_us = run_s["numpy_subset"] / subset_steps * 1e6
     numpy_full_s = numpy_us * 1e-6 * steps
@@ -151,14 +157,21 @@ def main():
         sdth, sdb, sweight = shard_batch(dth, db, jnp.ones_like(dth))
         sweight = jax.device_put(jnp.where(jnp.arange(sweight.shape[0]) < n * n, sweight, 0.0), sweight.sharding)
         sharded_cost = sharded_surface_cost(surface_cost, n * n)
-        s_forward = jax.jit(sharded_cost)
-        s_backward = jax.jit(jax.grad(lambda g, a, b, w: sharded_cost(g, a, b, w, checkpoint=GRADIENT_CHECKPOINT)))
-        s_compile, s_run, s_rounds = timed_side_by_side({"forward": s_forward, "reverse": s_backward}, (gains, sdth, sdb, sweight),
+        s_forward = jax.jit(sharded_cost, compiler_options=options)
+        s_forward_xla_defaults = jax.jit(sharded_cost)
+        s_backward = jax.jit(jax.grad(lambda g, a, b, w: sharded_cost(g, a, b, w, checkpoint=GRADIENT_CHECKPOINT)),
+                             compiler_options=options)
+        s_compile, s_run, s_rounds = timed_side_by_side({"forward": s_forward, "forward_xla_defaults": s_forward_xla_defaults,
+                                                         "reverse": s_backward}, (gains, sdth, sdb, sweight),
                                                         rounds=ROUNDS, python_fns={"numpy_subset": numpy_subset})
         s_speedup_rounds = [r["numpy_subset"] * extrapolate / r["forward"] for r in s_rounds]
         sharded = {"devices": len(jax.devices()), "compile_s": s_compile["forward"], "run_s": s_run["forward"],
                    "sim_steps_per_s": steps / s_run["forward"], "speedup_vs_numpy_loop": statistics.median(s_speedup_rounds),
                    "speedup_per_round": s_speedup_rounds, "speedup_of_best_runs": s_run["numpy_subset"] * extrapolate / s_run["forward"],
+                   "xla_defaults": {"run_s": s_run["forward_xla_defaults"],
+                                    "speedup_vs_numpy_loop": statistics.median(r["numpy_subset"] * extrapolate / r["forward_xla_defaults"]
+                                                                               for r in s_rounds),
+                                    "library_options_gain": paired_ratio(s_rounds, "forward_xla_defaults", "forward")},
                    "max_abs_cost_diff_vs_single": float(abs(s_forward(gains, sdth, sdb, sweight) - forward(gains, dth, db))),
                    "max_abs_gradient_diff_vs_single": float(jnp.max(jnp.abs(s_backward(gains, sdth, sdb, sweight) - backward(gains, dth, db)))),
                    "reverse_mode_gradient": {"compile_s": s_compile["reverse"], "run_s": s_run["reverse"],
@@ -170,7 +183,14 @@ def main():
     report = {
         "benchmark": "QP-ARCLF Δθ×Δb surface (difference targets, K_r = 1.2, θ̂(0) = θ_nom)",
         "grid": f"{n}x{n}", "t_final": t_final, "dt": dt, "sim_steps": steps, "dtype": "float64", "unroll": UNROLL,
+        "compiler_options": options,
         "jax_forward": {"compile_s": f_compile, "run_s": f_run, "sim_steps_per_s": steps / f_run},
+        "jax_forward_xla_defaults": {
+            "run_s": run_s["forward_xla_defaults"],
+            "speedup_vs_numpy_loop": statistics.median(r["numpy_subset"] * extrapolate / r["forward_xla_defaults"] for r in rounds),
+            "library_options_gain": paired_ratio(rounds, "forward_xla_defaults", "forward"),
+            "cost_diff_vs_library_options": float(abs(forward_xla_defaults(gains, dth, db) - forward(gains, dth, db))),
+            "note": "the same forward run compiled with XLA's default options (jax.jit without compiler_options), in the same rounds"},
         "numpy_per_step_loop": {"us_per_step": numpy_us, "extrapolated_full_surface_s": numpy_full_s,
                                 "note": f"timed on {picks} cells x {subset_s} s in every round of the JAX runs (best run shown), "
                                         "extrapolated linearly"},
@@ -195,6 +215,9 @@ def main():
     Path(args.out).write_text(json.dumps(report, indent=1))
     print(f"forward: compile {f_compile:.1f} s, run {f_run:.3f} s, {steps / f_run:,.0f} sim-steps/s, "
           f"{report['speedup_vs_numpy_loop']:.0f}x the NumPy per-step loop ({numpy_us:.1f} us/step)")
+    xd = report["jax_forward_xla_defaults"]
+    print(f"forward with XLA's default options: run {xd['run_s']:.3f} s, {xd['speedup_vs_numpy_loop']:.0f}x the NumPy loop "
+          f"(the library's options {options} are {xd['library_options_gain']:.2f}x faster, paired)")
     print(f"reverse-mode gradient: run {b_run:.3f} s = {report['reverse_mode_gradient']['ratio_to_forward']:.2f}x the forward run "
           f"(median of per-round ratios {[round(x, 2) for x in report['reverse_mode_gradient']['per_round_ratios']]}; compile {b_compile:.1f} s)")
     print(f"forward-mode gradient: run {j_run:.3f} s = {report['forward_mode_gradient']['ratio_to_forward']:.2f}x the forward run "

@@ -7,6 +7,7 @@ Importing the package changes no global JAX setting; enable float64 yourself wit
 import importlib.metadata
 
 from . import certificates as certificates, controllers as controllers, plants as plants, qp as qp, sim as sim, sweep as sweep
+from ._compile import compiler_options as compiler_options, filter_jit as filter_jit, jit as jit
 from .qp import QPSolution as QPSolution, QPStatus as QPStatus
 from .sim import Trajectory as Trajectory, simulate as simulate
 

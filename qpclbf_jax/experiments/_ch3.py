@@ -360,9 +360,9 @@ def sweep_member(plant, controller, x0, reference_model, *, t_final, dt, push_st
 
 
 def _filter_jit(fn):
-    import equinox as eqx
+    from .._compile import filter_jit
 
-    return eqx.filter_jit(fn)
+    return filter_jit(fn)
 
 
 # Module-level jit (python scalars, strings and tuples are static): a repeated call with the same shapes reuses

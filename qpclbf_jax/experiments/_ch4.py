@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._compile import jit
 from ..certificates import rapid_exponential_clf
 from ..controllers._backstepping import BacksteppingTVRQP, StrictFeedbackModel, random_networks, to_z
 from ..controllers._qp_clbf_fl import QPCLBFFL
@@ -232,7 +233,7 @@ def true_lumps(controller: BacksteppingTVRQP, plant, disturbance, traj):
         fns, _ = controller.virtual_input_functions(controller.cl_moments(disc.stacks))
         return controller.cl_targets(fns, z, t, disc.theta, residual)
 
-    return jax.jit(jax.vmap(one))(traj.ts, traj.xs, traj.us, traj.discrete_states)
+    return jit(jax.vmap(one))(traj.ts, traj.xs, traj.us, traj.discrete_states)
 
 
 def _to_numpy(metrics):
@@ -425,7 +426,7 @@ def sweep_members(plant, controller, x0, disturbance, parameter_errors, disturba
         traj = simulate(plant, ctrl, x0, t_final=t_final, dt=dt, disturbance=dist, save_every=save_every)
         return table_metrics(traj)
 
-    out = jax.jit(jax.vmap(member))(jnp.asarray(de.ravel()), jnp.asarray(ds.ravel()))
+    out = jit(jax.vmap(member))(jnp.asarray(de.ravel()), jnp.asarray(ds.ravel()))
     return {k: np.asarray(v).reshape(de.shape) for k, v in out.items()}
 
 

@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._compile import jit
 from ..certificates import quadratic_clf
 from ..controllers._cl_qp_clbf_ch5 import SmootherCLQPCLBF
 from ..controllers._fcl_qp_clbf import (
@@ -318,7 +319,7 @@ def run_sweep(scenario, out_dir: Path, progress):
 
     progress(f"{members} members ({len(a_scale)} a0 x {len(b_scale)} b0 x {seeds} seeds) in one vmapped call...")
     start = time.perf_counter()
-    rel, metrics = jax.jit(jax.vmap(member))(jnp.asarray(A.ravel()), jnp.asarray(B.ravel()),
+    rel, metrics = jit(jax.vmap(member))(jnp.asarray(A.ravel()), jnp.asarray(B.ravel()),
                                                       jnp.asarray(S.ravel(), jnp.int32))
     jax.block_until_ready(rel)
     elapsed = time.perf_counter() - start

@@ -11,6 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._compile import jit
 from ..sim import simulate
 from ..sweep import grid_sweep, plot_surfaces
 from ._build import build_controller, build_disturbance, build_plant, build_reference, perturb_plant, simulate_kwargs
@@ -164,7 +165,7 @@ def run_single(scenario, out_dir: Path, progress: Progress):
         progress(f"variant {i + 1}/{len(scenario.variants)} '{variant['label']}': simulating...")
         start = time.perf_counter()
         traj = simulate(plant, controller, x0, disturbance=disturbance, **kwargs)
-        metrics = jax.jit(lambda tr, c, v=variant: _run_metrics(v, tr, plant, c))(traj, controller)
+        metrics = jit(lambda tr, c, v=variant: _run_metrics(v, tr, plant, c))(traj, controller)
         jax.block_until_ready((traj, metrics))
         timings[variant["label"]] = {"seconds_including_compile": time.perf_counter() - start}
         results[variant["label"]] = _to_numpy(metrics)

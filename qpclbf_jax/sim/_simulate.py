@@ -8,6 +8,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, PyTree
 
+from .._compile import filter_jit
 from ..controllers._base import AbstractController, Diagnostics
 from ..plants._base import AbstractPlant
 from ..qp import QPStatus
@@ -181,7 +182,7 @@ def simulate(
     )
 
 
-@eqx.filter_jit
+@filter_jit
 def _simulate(plant, controller, x0, disturbance, measurement_noise, solver, num_steps, dt, substeps,
               save_every, metrics_window, divergence_bound, t0, checkpoint, continuous_control, unroll):
     dtype = jnp.result_type(x0, float)

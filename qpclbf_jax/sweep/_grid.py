@@ -9,6 +9,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, PyTree
 
+from .._compile import filter_jit
+
 
 class GridResult(eqx.Module):
     """Outputs of `grid_sweep`, each leaf with leading axes `shape` (one per grid axis, in order).
@@ -68,7 +70,7 @@ def grid_sweep(
         return jax.lax.map(lambda p: fn(**p), points, batch_size=batch_size)
 
     if jit:
-        run = eqx.filter_jit(run)
+        run = filter_jit(run)
     out = run(flat)
     out = jax.tree_util.tree_map(lambda leaf: leaf.reshape(shape + leaf.shape[1:]), out)
     return GridResult(axes=names, values=tuple(values), outputs=out)

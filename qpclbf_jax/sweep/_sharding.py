@@ -36,6 +36,8 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from jaxtyping import PyTree
 
+from .._compile import jit
+
 
 def batch_mesh(devices: Sequence | None = None, axis_name: str = "batch") -> Mesh:
     """A one-dimensional `Mesh` over `devices` (default: every device of every process)."""
@@ -66,14 +68,14 @@ def _sharded_runner(fn, mesh, chunk_size):
     spec = PartitionSpec(mesh.axis_names[0])
     # check_vma=False: the closed loop's scan carries start from constants (zeros) and become
     # per-shard values, which the varying-axes check would otherwise reject; members never communicate.
-    return jax.jit(jax.shard_map(lambda shard: chunked_map(fn, shard, chunk_size), mesh=mesh, in_specs=spec,
-                                 out_specs=spec, check_vma=False))
+    return jit(jax.shard_map(lambda shard: chunked_map(fn, shard, chunk_size), mesh=mesh, in_specs=spec,
+                             out_specs=spec, check_vma=False))
 
 
 @functools.lru_cache(maxsize=64)
 def single_device_runner(fn, chunk_size):
     """The jitted `chunked_map` of `fn` (cached, so repeated calls do not recompile)."""
-    return jax.jit(lambda inputs: chunked_map(fn, inputs, chunk_size))
+    return jit(lambda inputs: chunked_map(fn, inputs, chunk_size))
 
 
 def sharded_map(fn: Callable[[PyTree], PyTree], inputs: PyTree, *, mesh: Mesh | None = None,

@@ -13,6 +13,7 @@ import jax.numpy as jnp
 import optax
 from jaxtyping import Array, Float, PyTree
 
+from .._compile import filter_jit
 from ._gains import GainSpace, Positive
 
 
@@ -64,7 +65,7 @@ def make_tuner(objective: Callable[[dict[str, Array]], Float[Array, ""]], space:
         params = space.to_params(gains)
         return TuningState(params=params, opt_state=optimizer.init(params), step=jnp.asarray(0))
 
-    @eqx.filter_jit
+    @filter_jit
     def step(state: TuningState) -> tuple[TuningState, StepInfo]:
         cost, grads = jax.value_and_grad(loss)(state.params)
         updates, opt_state = optimizer.update(grads, state.opt_state, state.params)

@@ -9,6 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from .._compile import jit
 from ..sweep import grid_sweep
 
 
@@ -129,7 +130,7 @@ def worst_case_search(
     if starts.ndim != 2 or starts.shape[1] != len(names):
         raise ValueError(f"worst_case_search: `starts` must have shape (s, {len(names)}), got {starts.shape}.")
 
-    @jax.jit
+    @jit
     def evaluate(points):
         def one(p):
             return cost({n: p[i] for i, n in enumerate(names)})
