@@ -6,14 +6,19 @@ import time
 import jax
 
 
-def timed_side_by_side(fns, args, rounds=4, python_fns=None):
+def timed_side_by_side(fns, args, rounds=4, python_fns=None, bracket=None, rotate=False):
     """Compile each of `fns` on `args`, then run them in turn `rounds` times.
 
     Interleaving makes a ratio between them robust to the slow drifts of a shared machine: its speed
     here changes by up to 2x over minutes, so the two runs of one round see the same machine, where
     the best runs of each function may come from different phases (see `paired_ratio`).
-    `python_fns` (name: zero-argument callable, e.g. a NumPy reference loop) run in the same rounds,
-    after the compiled functions, so that a JAX-vs-NumPy ratio is paired as well.
+    `python_fns` (name: zero-argument callable, e.g. a NumPy reference loop) run in the same rounds so
+    that a JAX-vs-NumPy ratio is paired as well: right before and right after each compiled function
+    named in `bracket` (default: the first one), a run shared between neighbours, so each bracketed
+    function is timed between two Python runs seconds apart. A round's `"{py}@{name}"` is the mean of
+    the two runs around `name`, and `py` the mean of all of the round's runs. `rotate=True` starts
+    round i at the i-th function (cyclically), so that order effects (a run right after a large
+    gradient run, or right after the Python loop) fall on every function alike.
 
     Returns:
         `(compile_s, best, per_round)`: compile seconds and best run seconds by name, and the list of
@@ -24,17 +29,36 @@ def timed_side_by_side(fns, args, rounds=4, python_fns=None):
         start = time.perf_counter()
         compiled[name] = fn.lower(*args).compile()
         compile_s[name] = time.perf_counter() - start
-    per_round = []
-    for _ in range(rounds):
-        times = {}
-        for name, fn in compiled.items():
-            start = time.perf_counter()
-            jax.block_until_ready(fn(*args))
-            times[name] = time.perf_counter() - start
-        for name, fn in (python_fns or {}).items():
+    python_fns = python_fns or {}
+    bracket = list(compiled)[:1] if bracket is None else list(bracket)
+
+    def run_python(log):
+        for name, fn in python_fns.items():
             start = time.perf_counter()
             fn()
+            log.setdefault(name, []).append(time.perf_counter() - start)
+
+    per_round = []
+    names = list(compiled)
+    for index in range(rounds):
+        # Rotate the order each round, so that no function always runs first (or right after another).
+        order = names[index % len(names):] + names[:index % len(names)] if rotate else names
+        times, python_runs, after_python = {}, {}, False
+        for name in order:
+            if python_fns and name in bracket and not after_python:
+                run_python(python_runs)
+            start = time.perf_counter()
+            jax.block_until_ready(compiled[name](*args))
             times[name] = time.perf_counter() - start
+            after_python = False
+            if python_fns and name in bracket:
+                run_python(python_runs)
+                after_python = True
+                for py, runs in python_runs.items():
+                    times[f"{py}@{name}"] = 0.5 * (runs[-2] + runs[-1])
+        if python_fns and not bracket:
+            run_python(python_runs)
+        times.update({py: statistics.mean(runs) for py, runs in python_runs.items()})
         per_round.append(times)
     best = {name: min(r[name] for r in per_round) for name in per_round[0]}
     return compile_s, best, per_round

@@ -41,7 +41,8 @@ from qpclbf_jax.testing import numpy_arclf_loop  # noqa: E402
 UNROLL = 1
 SAVE_EVERY = None  # None: 100 saved samples per run (metrics use every sample either way)
 GRADIENT_CHECKPOINT = "step"  # simulate(checkpoint="step"): the fastest reverse mode on CPU (see its docstring)
-ROUNDS = 6  # interleaved rounds of forward / gradient runs (see _timing.timed_side_by_side)
+ROUNDS = 8  # interleaved rounds of the 4 single-device runs (rotated: two full cycles; see _timing.timed_side_by_side)
+SHARDED_ROUNDS = 6  # of the 3 sharded runs
 
 
 def build(t_final, dt, n):
@@ -144,10 +145,11 @@ def main():
     forward_mode = jax.jit(jax.jacfwd(surface_cost), compiler_options=options)
     compile_s, run_s, rounds = timed_side_by_side({"forward": forward, "forward_xla_defaults": forward_xla_defaults,
                                                    "reverse": backward, "forward_mode": forward_mode},
-                                                  (gains, dth, db), rounds=ROUNDS, python_fns={"numpy_subset": numpy_subset})
+                                                  (gains, dth, db), rounds=ROUNDS, python_fns={"numpy_subset": numpy_subset},
+                                                  bracket=("forward", "forward_xla_defaults"), rotate=True)
     numpy_us = run_s["numpy_subset"] / subset_steps * 1e6
     numpy_full_s = numpy_us * 1e-6 * steps
-    speedup_rounds = [r["numpy_subset"] * extrapolate / r["forward"] for r in rounds]
+    speedup_rounds = [r["numpy_subset@forward"] * extrapolate / r["forward"] for r in rounds]
     f_compile, f_run = compile_s["forward"], run_s["forward"]
     b_compile, b_run = compile_s["reverse"], run_s["reverse"]
     j_compile, j_run = compile_s["forward_mode"], run_s["forward_mode"]
@@ -163,13 +165,14 @@ def main():
                              compiler_options=options)
         s_compile, s_run, s_rounds = timed_side_by_side({"forward": s_forward, "forward_xla_defaults": s_forward_xla_defaults,
                                                          "reverse": s_backward}, (gains, sdth, sdb, sweight),
-                                                        rounds=ROUNDS, python_fns={"numpy_subset": numpy_subset})
-        s_speedup_rounds = [r["numpy_subset"] * extrapolate / r["forward"] for r in s_rounds]
+                                                        rounds=SHARDED_ROUNDS, python_fns={"numpy_subset": numpy_subset},
+                                                        bracket=("forward", "forward_xla_defaults"), rotate=True)
+        s_speedup_rounds = [r["numpy_subset@forward"] * extrapolate / r["forward"] for r in s_rounds]
         sharded = {"devices": len(jax.devices()), "compile_s": s_compile["forward"], "run_s": s_run["forward"],
                    "sim_steps_per_s": steps / s_run["forward"], "speedup_vs_numpy_loop": statistics.median(s_speedup_rounds),
                    "speedup_per_round": s_speedup_rounds, "speedup_of_best_runs": s_run["numpy_subset"] * extrapolate / s_run["forward"],
                    "xla_defaults": {"run_s": s_run["forward_xla_defaults"],
-                                    "speedup_vs_numpy_loop": statistics.median(r["numpy_subset"] * extrapolate / r["forward_xla_defaults"]
+                                    "speedup_vs_numpy_loop": statistics.median(r["numpy_subset@forward_xla_defaults"] * extrapolate / r["forward_xla_defaults"]
                                                                                for r in s_rounds),
                                     "library_options_gain": paired_ratio(s_rounds, "forward_xla_defaults", "forward")},
                    "max_abs_cost_diff_vs_single": float(abs(s_forward(gains, sdth, sdb, sweight) - forward(gains, dth, db))),
@@ -187,17 +190,18 @@ def main():
         "jax_forward": {"compile_s": f_compile, "run_s": f_run, "sim_steps_per_s": steps / f_run},
         "jax_forward_xla_defaults": {
             "run_s": run_s["forward_xla_defaults"],
-            "speedup_vs_numpy_loop": statistics.median(r["numpy_subset"] * extrapolate / r["forward_xla_defaults"] for r in rounds),
+            "speedup_vs_numpy_loop": statistics.median(r["numpy_subset@forward_xla_defaults"] * extrapolate / r["forward_xla_defaults"] for r in rounds),
             "library_options_gain": paired_ratio(rounds, "forward_xla_defaults", "forward"),
             "cost_diff_vs_library_options": float(abs(forward_xla_defaults(gains, dth, db) - forward(gains, dth, db))),
             "note": "the same forward run compiled with XLA's default options (jax.jit without compiler_options), in the same rounds"},
         "numpy_per_step_loop": {"us_per_step": numpy_us, "extrapolated_full_surface_s": numpy_full_s,
-                                "note": f"timed on {picks} cells x {subset_s} s in every round of the JAX runs (best run shown), "
+                                "note": f"timed on {picks} cells x {subset_s} s right before and after each forward run of every round (best shown), "
                                         "extrapolated linearly"},
         "speedup_vs_numpy_loop": statistics.median(speedup_rounds),
         "speedup_per_round": speedup_rounds,
         "speedup_of_best_runs": numpy_full_s / f_run,
-        "speedup_timing": f"median over {ROUNDS} rounds of (NumPy subset time x {extrapolate:.0f}) / (JAX forward time), both from the same round",
+        "speedup_timing": f"median over {ROUNDS} rounds of (NumPy subset time x {extrapolate:.0f}) / (JAX forward time), the NumPy time "
+                          "the mean of the runs right before and right after that forward run",
         "reverse_mode_gradient": {"compile_s": b_compile, "run_s": b_run, "ratio_to_forward": paired_ratio(rounds, "reverse", "forward"),
                                   "ratio_of_best_runs": b_run / f_run, "per_round_ratios": [r["reverse"] / r["forward"] for r in rounds],
                                   "wrt": "(gamma, K_r, eta_a, eta_b) of the surface-mean RMSEx + 0.1 RMSu",

@@ -22,6 +22,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 from _timing import paired_ratio, timed_side_by_side  # noqa: E402  (benchmarks/, the script's folder)
 
+from qpclbf_jax import compiler_options  # noqa: E402
 from qpclbf_jax.certificates import rapid_exponential_clf  # noqa: E402
 from qpclbf_jax.controllers import QPARCLF  # noqa: E402
 from qpclbf_jax.experiments import load_scenario  # noqa: E402
@@ -105,12 +106,13 @@ def gradient_ratio(t_final, n):
 
     gains = jnp.array([2.0, 1.2, 1.0, 1.0])
     modes = {"no checkpointing": False, "checkpointed blocks of 100 steps": "block", "checkpointed steps": "step"}
-    forward = jax.jit(surface_cost)
+    options = compiler_options()  # the library's, as its own jitted entry points use them
+    forward = jax.jit(surface_cost, compiler_options=options)
     out = {}
     for key, mode in modes.items():
         # Each gradient is paired with the forward run on its own: the GB-sized tape of the uncheckpointed
         # gradient would otherwise disturb (page faults, memory pressure) the runs interleaved with it.
-        fns = {"forward": forward, key: jax.jit(jax.grad(functools.partial(surface_cost, checkpoint=mode)))}
+        fns = {"forward": forward, key: jax.jit(jax.grad(functools.partial(surface_cost, checkpoint=mode)), compiler_options=options)}
         compile_s, best, rounds = timed_side_by_side(fns, (gains,), rounds=3 if mode is False else 6)
         ratios = [r[key] / r["forward"] for r in rounds]
         out[key] = {"checkpoint": mode, "forward_run_s": best["forward"], "forward_compile_s": compile_s["forward"],
@@ -120,7 +122,7 @@ def gradient_ratio(t_final, n):
         print(f"gradient/forward ({key}): best {best[key]:.3f} s / {best['forward']:.3f} s; median of the per-round ratios "
               f"{out[key]['ratio_gradient_to_forward']:.2f}x (rounds: {', '.join(f'{x:.2f}' for x in ratios)})")
     cost = f"mean over {n}x{n} Δθ×Δb cells of RMSEx + 0.1 RMSu, QP-ARCLF, {t_final} s at 1 kHz ({n * n * steps:,} steps)"
-    return {"cost": cost, "wrt": "(gamma, K_r, eta_a, eta_b)", "timing": "each gradient compiled with the forward run, then the two run in turn (6 rounds; 3 without "
+    return {"cost": cost, "wrt": "(gamma, K_r, eta_a, eta_b)", "compiler_options": options, "timing": "each gradient compiled with the forward run, then the two run in turn (6 rounds; 3 without "
                       "checkpointing); run times are the best of each, ratios the median over rounds of the ratio within a round "
                       "(the machine's speed drifts by up to 2x over minutes)",
             "results": out}
@@ -139,7 +141,7 @@ def gradient_memory(t_final):
 
         gains = jnp.array([2.0, 1.2, 1.0, 1.0])
         start = time.perf_counter()
-        compiled = jax.jit(jax.grad(cost)).lower(gains).compile()
+        compiled = jax.jit(jax.grad(cost), compiler_options=compiler_options()).lower(gains).compile()
         compile_s = time.perf_counter() - start
         mem = compiled.memory_analysis()
         record = {"save_every": save_every, "compile_s": compile_s,
@@ -150,7 +152,7 @@ def gradient_memory(t_final):
             grad = jax.block_until_ready(compiled(gains))
             record["gradient_run_s"] = time.perf_counter() - start
             record["gradient"] = np.asarray(grad).tolist()
-            f = jax.jit(cost).lower(gains).compile()
+            f = jax.jit(cost, compiler_options=compiler_options()).lower(gains).compile()
             start = time.perf_counter()
             jax.block_until_ready(f(gains))
             record["forward_run_s"] = time.perf_counter() - start

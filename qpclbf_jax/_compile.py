@@ -2,12 +2,19 @@ r"""XLA compile options for the library's own jitted entry points, and the `jit`
 
 The closed loops here are long `lax.scan`s over steps whose dots are tiny (2×2 to 31×3 per member).
 On CPU, jaxlib 0.10's XLA hands such dots to YNNPACK fusions by default
-(`xla_cpu_experimental_ynn_fusion_type`); each is then a library call that does not fuse with its
-elementwise neighbours, and on two devices the calls also compete for threads. XLA's own dot emitter
-is faster on these shapes. Measured on this project's 2-core CPU (ARCLF surface, 121 members,
-alternating compiles in one process): one device 36.2 → 33.4 ms per simulated second, two devices
-16.1 → 13.4 ms. The results are the same to the last digit on the experiments' costs (the dots have
-two to five terms). Larger dots (e.g. Chapter 4's 26-feature RBF network) see no loss either.
+(`xla_cpu_experimental_ynn_fusion_type`): each is then a library call that does not fuse with its
+elementwise neighbours, and with several CPU devices the calls also compete for threads. XLA's own
+dot emitter is faster on these shapes. Measured on this project's 2-core CPU (2026-12-15):
+
+- QP-ARCLF 121-cell surface, one device, compiles alternating in one process: 36.2 → 33.4 ms per
+  simulated second pinned to one core; 1.26× in the paired rounds of `bench_arclf_surface.py`;
+- the same surface over two CPU devices (`shard_map`): 16.1 → 13.4 ms, 1.21× paired;
+- the Chapter 3 foot-leg sweep and the Chapter 4 flexible-joint sweep: no difference beyond the
+  machine's noise (Ch.4: 0.397 s vs 0.407 s for 100 members × 2 s).
+
+Results agree to round-off, as any change of summation order does: bit for bit on the ARCLF surface
+cost, 1e-12 on its trajectories; the Chapter 4 proposed controller, whose high-gain backstepping
+amplifies round-off, differs in peak |u| by 3e-4 relative over 2 s (its baseline by 3e-7).
 
 The options are per compiled program (`jax.jit(..., compiler_options=...)`), so setting them changes
 nothing for any other JAX code in the process; a jaxlib that does not know an option gets none of
@@ -34,7 +41,8 @@ DISABLE_ENV = "QPCLBF_JAX_XLA_DEFAULTS"
 def _accepted(backend: str, options: tuple[tuple[str, Any], ...]) -> bool:
     # Older or newer jaxlibs may not know an option ("No such compile option"): probe once per backend.
     try:
-        jax.jit(lambda x: x + 1.0, compiler_options=dict(options), backend=backend).lower(1.0).compile()
+        operand = jax.device_put(1.0, jax.local_devices(backend=backend)[0])
+        jax.jit(lambda x: x + 1.0, compiler_options=dict(options)).lower(operand).compile()
     except Exception:  # noqa: BLE001  (any failure means: do not use the options)
         return False
     return True
