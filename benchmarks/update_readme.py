@@ -55,16 +55,23 @@ def rows():
         per_round = arclf.get("speedup_per_round")
         rounds = (f"; ratios are medians of {len(per_round)} rounds timing both sides, speed-up "
                   f"{min(per_round):.0f}–{max(per_round):.0f}× by round") if per_round else ""
+        xd = arclf.get("jax_forward_xla_defaults")
+        defaults = (f"; with XLA's default compile options {xd['speedup_vs_numpy_loop']:.0f}× (the library's "
+                    f"`compiler_options()` are {xd['library_options_gain']:.2f}× faster, paired)") if xd else ""
         out.append(f"| QP-ARCLF {arclf['grid']} surface, {arclf['t_final']:g} s at {1 / arclf['dt']:g} Hz, float64 | "
                    f"run {f['run_s']:.2f} s (compile {f['compile_s']:.1f} s), {f['sim_steps_per_s'] / 1e6:.2f} M sim-steps/s | "
                    f"**{arclf['speedup_vs_numpy_loop']:.0f}×** the NumPy per-step loop "
-                   f"({arclf['numpy_per_step_loop']['us_per_step']:.0f} µs/step{rounds}); {grads} | {where} |")
+                   f"({arclf['numpy_per_step_loop']['us_per_step']:.0f} µs/step{rounds}{defaults}); {grads} | {where} |")
         sh = arclf.get("sharded")
         if sh:
+            s_per_round = sh.get("speedup_per_round")
+            s_rounds = f" ({min(s_per_round):.0f}–{max(s_per_round):.0f}× by round)" if s_per_round else ""
+            s_xd = sh.get("xla_defaults")
+            s_defaults = (f"; with XLA's default compile options {s_xd['speedup_vs_numpy_loop']:.0f}×" if s_xd else "")
             out.append(f"| QP-ARCLF {arclf['grid']} surface, float64 sharded over {sh['devices']} devices | "
                        f"run {sh['run_s']:.2f} s, {sh['sim_steps_per_s'] / 1e6:.2f} M sim-steps/s | "
-                       f"**{sh['speedup_vs_numpy_loop']:.0f}×** the NumPy per-step loop; reverse-mode gradient "
-                       f"{sh['reverse_mode_gradient']['ratio_to_forward']:.1f}× its forward run | {where} |")
+                       f"**{sh['speedup_vs_numpy_loop']:.0f}×** the single-threaded NumPy per-step loop{s_rounds}{s_defaults}; "
+                       f"reverse-mode gradient {sh['reverse_mode_gradient']['ratio_to_forward']:.1f}× its forward run | {where} |")
     ch3 = _load("ch3_sweep.json")
     if ch3 and not ch3.get("quick"):
         j = ch3["jax"]
