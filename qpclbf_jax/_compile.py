@@ -11,7 +11,8 @@ dot emitter is faster on these shapes. Measured on this project's 2-core CPU (20
   `bench_arclf_surface.py`;
 - the same surface over two CPU devices (`shard_map`): 16.1 → 13.4 ms; 1.14× and 1.21× paired;
 - the Chapter 3 foot-leg sweep and the Chapter 4 flexible-joint sweep: no difference beyond the
-  machine's noise (Ch.4: 0.397 s vs 0.407 s for 100 members × 2 s).
+  machine's noise (Ch.4: 0.397 s vs 0.407 s for 100 members × 2 s), and so is the 10,000-member
+  QP-ARCLF Monte Carlo with measurement noise (179.9 s on one device, 179 s with XLA's defaults).
 
 Results agree to round-off, as any change of summation order does: bit for bit on the ARCLF surface
 cost, 1e-12 on its trajectories; the Chapter 4 proposed controller, whose high-gain backstepping
