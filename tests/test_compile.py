@@ -42,7 +42,6 @@ def test_options_off_by_environment(monkeypatch):
 def test_an_option_the_jaxlib_rejects_gives_none(monkeypatch):
     monkeypatch.setattr(_compile, "_CPU_OPTIONS", (("xla_cpu_option_that_does_not_exist_qpclbf", True),))
     assert _compile.compiler_options("cpu") == {}
-    _compile._accepted.cache_clear()
 
 
 def test_other_backends_get_none():

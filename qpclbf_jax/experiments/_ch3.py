@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._compile import filter_jit
 from ..controllers._qp_irclf import QPIRCLF, error_state_clf
 from ..controllers._qp_rclf_ch3 import QPRCLF, AdaptiveQPRCLF
 from ..estimators import KinematicKalmanFilter
@@ -359,15 +360,9 @@ def sweep_member(plant, controller, x0, reference_model, *, t_final, dt, push_st
     return member
 
 
-def _filter_jit(fn):
-    from .._compile import filter_jit
-
-    return filter_jit(fn)
-
-
 # Module-level jit (python scalars, strings and tuples are static): a repeated call with the same shapes reuses
 # the compiled sweep instead of retracing a fresh closure.
-_sweep_call = _filter_jit(_sweep_members_impl)
+_sweep_call = filter_jit(_sweep_members_impl)
 
 
 def _replace_model(controller, model):
