@@ -67,3 +67,42 @@ def timed_side_by_side(fns, args, rounds=4, python_fns=None, bracket=None, rotat
 def paired_ratio(per_round, numerator, denominator):
     """Median over rounds of the ratio of two functions' run times within the same round."""
     return statistics.median(r[numerator] / r[denominator] for r in per_round)
+
+
+def run_on_one_core(script, *args, timeout=3600):
+    """Run `python script *args --one-core-worker OUT --worker-core N` (one XLA CPU device); return OUT's JSON.
+
+    The worker must call `pin_to_core(N)` before it first uses JAX.
+
+    Why a separate process: a JAX process started with several host devices
+    (`--xla_force_host_platform_device_count`, which the sharded rows need) runs a one-device program
+    about 1.6x slower when pinned, and an unpinned one spreads each step's tiny kernels over the intra-op
+    thread pool (1.3-1.6x slower than pinned, measured 2026-12-15). A process that owns exactly one core
+    and one device is the per-core figure to set beside a single-threaded NumPy loop, which the worker
+    times in that same process, on that same core. The core is the last one this process may use.
+    """
+    import json
+    import os
+    import subprocess
+    import sys
+    import tempfile
+
+    core = max(os.sched_getaffinity(0))
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=1"}
+    with tempfile.TemporaryDirectory() as tmp:
+        out = os.path.join(tmp, "one_core.json")
+        subprocess.run([sys.executable, str(script), *args, "--one-core-worker", out, "--worker-core", str(core)], env=env,
+                       check=True, timeout=timeout)
+        with open(out) as handle:
+            report = json.load(handle)
+    report["core"] = core
+    return report
+
+
+def pin_to_core(core):
+    """Pin this process to `core` before JAX's CPU client starts (its thread pool is sized then); check one device."""
+    import os
+
+    os.sched_setaffinity(0, {core})
+    if len(jax.devices()) != 1:
+        raise RuntimeError(f"one-core worker: expected one XLA device, got {jax.devices()} (XLA_FLAGS={os.environ.get('XLA_FLAGS')!r})")

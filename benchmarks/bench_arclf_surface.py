@@ -27,7 +27,7 @@ jax.config.update("jax_enable_x64", True)
 import equinox as eqx  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-from _timing import paired_ratio, timed_side_by_side  # noqa: E402  (benchmarks/, the script's folder)
+from _timing import paired_ratio, pin_to_core, run_on_one_core, timed_side_by_side  # noqa: E402  (benchmarks/, the script's folder)
 
 from qpclbf_jax import compiler_options  # noqa: E402
 from qpclbf_jax.certificates import rapid_exponential_clf  # noqa: E402
@@ -43,6 +43,7 @@ SAVE_EVERY = None  # None: 100 saved samples per run (metrics use every sample e
 GRADIENT_CHECKPOINT = "step"  # simulate(checkpoint="step"): the fastest reverse mode on CPU (see its docstring)
 ROUNDS = 8  # interleaved rounds of the 4 single-device runs (rotated: two full cycles; see _timing.timed_side_by_side)
 SHARDED_ROUNDS = 6  # of the 3 sharded runs
+ONE_CORE_ROUNDS = 6  # of the 3 runs of the one-core process (two full cycles)
 
 
 def build(t_final, dt, n):
@@ -115,24 +116,79 @@ def timed(fn, *args, repeats):
     return compile_s, min(runs)
 
 
-def main():
-    parser = argparse.ArgumentParser()
-    parser.add_argument("--quick", action="store_true")
-    parser.add_argument("--out", default=str(Path(__file__).parent / "results" / "arclf_surface.json"))
-    args = parser.parse_args()
-    t_final, dt, n = (5.0, 1e-3, 5) if args.quick else (30.0, 1e-3, 11)
-    steps = n * n * int(round(t_final / dt))
-    # NumPy per-step loop of the same controller on a subset, extrapolated; timed in every round of the JAX runs.
-    subset_s, picks = (0.5, 2) if args.quick else (2.0, 3)
+def sizes(quick):
+    """(t_final, dt, n) of the surface, and the NumPy subset: (seconds, cells)."""
+    return ((5.0, 1e-3, 5), (0.5, 2)) if quick else ((30.0, 1e-3, 11), (2.0, 3))
+
+
+def numpy_reference(t_final, dt, n, subset_s, picks):
+    """The NumPy per-step loop on a subset of cells, and the factor that extrapolates it to the surface."""
     grid = np.linspace(-0.5, 0.5, n)
-    subset_steps = picks * round(subset_s / dt)
 
     def numpy_subset():
         for a, b in [(grid[0], grid[0]), (grid[n // 2], grid[n // 2]), (grid[-1], grid[0])][:picks]:
             numpy_arclf_loop(((1 + a), -(1 + a)), 1 + b, theta0=(1.0, -1.0), t_final=subset_s, dt=dt)
 
+    subset_steps = picks * round(subset_s / dt)
+    return numpy_subset, subset_steps, n * n * int(round(t_final / dt)) / subset_steps
+
+
+def one_core_worker(quick, out, core):
+    """The per-core rows, run by `run_on_one_core` in a process pinned to one core with one XLA device.
+
+    Forward (library options and XLA's defaults) and reverse-mode runs in rotated rounds, the NumPy loop right
+    before and after each forward run, on the same core.
+    """
+    pin_to_core(core)
+    (t_final, dt, n), (subset_s, picks) = sizes(quick)
+    steps = n * n * int(round(t_final / dt))
+    numpy_subset, subset_steps, extrapolate = numpy_reference(t_final, dt, n, subset_s, picks)
+    numpy_subset()  # warm-up
+    surface_cost, (dth, db) = build(t_final, dt, n)
+    gains = jnp.array([2.0, 1.2, 1.0, 1.0])
+    options = compiler_options()
+    fns = {"forward": jax.jit(surface_cost, compiler_options=options), "forward_xla_defaults": jax.jit(surface_cost),
+           "reverse": jax.jit(jax.grad(lambda g, a, b: surface_cost(g, a, b, checkpoint=GRADIENT_CHECKPOINT)), compiler_options=options)}
+    compile_s, run_s, rounds = timed_side_by_side(fns, (gains, dth, db), rounds=ONE_CORE_ROUNDS,
+                                                  python_fns={"numpy_subset": numpy_subset},
+                                                  bracket=("forward", "forward_xla_defaults"), rotate=True)
+    speedups = [r["numpy_subset@forward"] * extrapolate / r["forward"] for r in rounds]
+    report = {
+        "devices": len(jax.devices()), "affinity": sorted(os.sched_getaffinity(0)),
+        "compile_s": compile_s["forward"], "run_s": run_s["forward"], "sim_steps_per_s": steps / run_s["forward"],
+        "numpy_us_per_step": run_s["numpy_subset"] / subset_steps * 1e6,
+        "speedup_vs_numpy_loop": statistics.median(speedups), "speedup_per_round": speedups,
+        "xla_defaults": {"run_s": run_s["forward_xla_defaults"],
+                         "speedup_vs_numpy_loop": statistics.median(r["numpy_subset@forward_xla_defaults"] * extrapolate
+                                                                    / r["forward_xla_defaults"] for r in rounds),
+                         "library_options_gain": paired_ratio(rounds, "forward_xla_defaults", "forward")},
+        "cost": float(fns["forward"](gains, dth, db)),
+        "reverse_mode_gradient": {"compile_s": compile_s["reverse"], "run_s": run_s["reverse"],
+                                  "ratio_to_forward": paired_ratio(rounds, "reverse", "forward"),
+                                  "per_round_ratios": [r["reverse"] / r["forward"] for r in rounds],
+                                  "checkpoint": GRADIENT_CHECKPOINT},
+        "note": "a separate process pinned to one core (os.sched_setaffinity) with one XLA CPU device; the NumPy loop runs "
+                "in the same process on the same core, right before and after each forward run",
+    }
+    Path(out).write_text(json.dumps(report, indent=1))
+
+
+def main():
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--out", default=str(Path(__file__).parent / "results" / "arclf_surface.json"))
+    parser.add_argument("--one-core-worker", metavar="OUT", help=argparse.SUPPRESS)  # internal: see one_core_worker
+    parser.add_argument("--worker-core", type=int, help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.one_core_worker:
+        return one_core_worker(args.quick, args.one_core_worker, args.worker_core)
+    # The per-core rows first, in their own pinned one-device process (see _timing.run_on_one_core).
+    one_core = run_on_one_core(Path(__file__), *(["--quick"] if args.quick else []))
+    (t_final, dt, n), (subset_s, picks) = sizes(args.quick)
+    steps = n * n * int(round(t_final / dt))
+    # NumPy per-step loop of the same controller on a subset, extrapolated; timed in every round of the JAX runs.
+    numpy_subset, subset_steps, extrapolate = numpy_reference(t_final, dt, n, subset_s, picks)
     numpy_subset()  # warm-up (imports, allocator) outside the timed rounds
-    extrapolate = steps / subset_steps  # NumPy seconds for the whole surface, per second of the subset
     surface_cost, (dth, db) = build(t_final, dt, n)
     gains = jnp.array([2.0, 1.2, 1.0, 1.0])
     # The library's compile options (qpclbf_jax.compiler_options(): on CPU, XLA's own emitter for the tiny dots
@@ -154,6 +210,7 @@ def main():
     b_compile, b_run = compile_s["reverse"], run_s["reverse"]
     j_compile, j_run = compile_s["forward_mode"], run_s["forward_mode"]
     grad_agreement = float(jnp.max(jnp.abs(forward_mode(gains, dth, db) - backward(gains, dth, db))))
+    one_core["abs_cost_diff_vs_this_process"] = abs(one_core["cost"] - float(forward(gains, dth, db)))
     sharded = {}
     if len(jax.devices()) > 1:
         sdth, sdb, sweight = shard_batch(dth, db, jnp.ones_like(dth))
@@ -212,6 +269,7 @@ def main():
                                   "max_abs_diff_vs_reverse": grad_agreement,
                                   "note": "jax.jacfwd: 4 tangents carried through one pass; the cheaper choice for a few gains"},
         "sharded": sharded,
+        "one_core": one_core,
         "environment": {"jax": jax.__version__, "device": str(jax.devices()[0]), "python": platform.python_version(),
                         "cpu_count": os.cpu_count(), "date": time.strftime("%Y-%m-%d")},
     }
@@ -226,6 +284,9 @@ def main():
           f"(median of per-round ratios {[round(x, 2) for x in report['reverse_mode_gradient']['per_round_ratios']]}; compile {b_compile:.1f} s)")
     print(f"forward-mode gradient: run {j_run:.3f} s = {report['forward_mode_gradient']['ratio_to_forward']:.2f}x the forward run "
           f"(max |diff| {grad_agreement:.1e})")
+    print(f"one core (pinned process, one device): run {one_core['run_s']:.3f} s, {one_core['speedup_vs_numpy_loop']:.0f}x the "
+          f"NumPy loop on that core (rounds {min(one_core['speedup_per_round']):.0f}-{max(one_core['speedup_per_round']):.0f}x); "
+          f"reverse-mode {one_core['reverse_mode_gradient']['ratio_to_forward']:.2f}x its forward")
     if sharded:
         print(f"sharded over {sharded['devices']} devices: run {sharded['run_s']:.3f} s, {sharded['speedup_vs_numpy_loop']:.0f}x the "
               f"NumPy loop; reverse-mode {sharded['reverse_mode_gradient']['ratio_to_forward']:.2f}x its forward")

@@ -279,7 +279,9 @@ class BacksteppingTVRQP(AbstractController):
     record_threshold: Float[Array, ""] = eqx.field(converter=as_float, default=0.1)
     enforce_barriers: bool = eqx.field(static=True, default=True)
     last_step: str = eqx.field(static=True, default="exact")
-    solver: ActiveSetQP = ActiveSetQP(relax_weight=1e6)
+    # A factory, not an instance: an array built at import would start JAX's backend then (fixing its device count
+    # and dtype before the user's `jax.config`/`XLA_FLAGS` settings).
+    solver: ActiveSetQP = eqx.field(default_factory=lambda: ActiveSetQP(relax_weight=1e6))
 
     def __check_init__(self):
         owner = "BacksteppingTVRQP"

@@ -68,7 +68,9 @@ class QPCLBFFL(AbstractController):
     alpha_hdot: Float[Array, ""] = eqx.field(converter=as_float, default=20.0)
     alpha_h: Float[Array, ""] = eqx.field(converter=as_float, default=100.0)
     enforce_barriers: bool = eqx.field(static=True, default=True)
-    solver: ActiveSetQP = ActiveSetQP(relax_weight=1e6)
+    # A factory, not an instance: an array built at import would start JAX's backend then (fixing its device count
+    # and dtype before the user's `jax.config`/`XLA_FLAGS` settings).
+    solver: ActiveSetQP = eqx.field(default_factory=lambda: ActiveSetQP(relax_weight=1e6))
 
     def __check_init__(self):
         if not isinstance(self.model, StrictFeedbackModel):

@@ -40,7 +40,8 @@ from ._base import AbstractController, Diagnostics
 # Every row of (3.41) carries its own relaxation variable, so the QP is always feasible and small (1 + 2 n_a
 # variables and rows: 8 candidate active sets for one active coordinate). Trying them all at once is branch-free
 # under vmap, where the dual method's loop runs until the slowest member of the batch has finished.
-_QP_SOLVER = ActiveSetQP(method="enumerate")
+# (Built where it is used, not at import: an array made at import would start JAX's backend.)
+_QP_METHOD = "enumerate"
 
 
 class ActiveSpaceState(eqx.Module):
@@ -180,7 +181,7 @@ def active_space_sample(ctrl, kind: str, adaptive_gain: bool, t, x, state: Activ
         jnp.concatenate([zc, -I, -I], axis=1),
     ])
     b = jnp.concatenate([-psi0[None], ref_ddot - v_ad - b0 * ctrl.u_min, -ref_ddot + v_ad + b0 * ctrl.u_max])
-    solution = solve_qp(H, jnp.zeros((1 + 2 * na,), dtype), A, b, solver=_QP_SOLVER)
+    solution = solve_qp(H, jnp.zeros((1 + 2 * na,), dtype), A, b, solver=ActiveSetQP(method=_QP_METHOD))
     h_rclf, v_opt = solution.z[0], solution.z[1 + na:]
 
     # 6. Control law (3.17) and saturation (3.3).
