@@ -25,6 +25,8 @@ jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
+from _timing import pin_to_core, run_on_one_core  # noqa: E402  (benchmarks/, the script's folder)
+
 from qpclbf_jax.experiments import load_scenario  # noqa: E402
 from qpclbf_jax.experiments._build import build_controller, build_plant, build_reference  # noqa: E402
 from qpclbf_jax.experiments._ch3 import sweep_member, sweep_members  # noqa: E402
@@ -139,7 +141,17 @@ def main():
     parser.add_argument("--numpy-members", type=int, default=1)
     parser.add_argument("--quick", action="store_true", help="smoke run (2 x 2 members, 0.5 s, NumPy 0.2 s); overrides the sizes")
     parser.add_argument("--out", default=str(Path(__file__).parent / "results" / "ch3_sweep.json"))
+    parser.add_argument("--one-core-worker", metavar="OUT", help=argparse.SUPPRESS)  # internal: the per-core row
+    parser.add_argument("--worker-core", type=int, help=argparse.SUPPRESS)
     args = parser.parse_args()
+    if args.one_core_worker:
+        pin_to_core(args.worker_core)  # before the first use of JAX (see _timing.run_on_one_core)
+        one_core = None
+    else:
+        # The per-core row first, in its own process pinned to one core with one XLA device.
+        forwarded = [f"--{k.replace('_', '-')}={getattr(args, k)}" for k in ("members_unc", "members_push", "t_final", "numpy_seconds",
+                                                                              "numpy_members")]
+        one_core = run_on_one_core(Path(__file__), *forwarded, *(["--quick"] if args.quick else []))
     if args.quick:
         args.members_unc, args.members_push, args.t_final, args.numpy_seconds, args.numpy_members = 2, 2, 0.5, 0.2, 1
     scenario = load_scenario("ch3-sweep-foot-leg")
@@ -173,6 +185,19 @@ def main():
     run = time.perf_counter() - t0
     np_after = numpy_rate()
     rate = members * steps / run
+    if args.one_core_worker:
+        np_rate = 0.5 * (np_before + np_after)
+        Path(args.one_core_worker).write_text(json.dumps({
+            "devices": len(jax.devices()), "affinity": sorted(os.sched_getaffinity(0)), "first_call_s": first, "run_s": run,
+            "sim_steps_per_s": rate, "numpy_sim_steps_per_s_before_after": [np_before, np_after],
+            "speedup_vs_numpy_loop": rate / np_rate, "falls": int(np.sum(out["fell"])),
+            "fell": np.asarray(out["fell"]).reshape(-1).tolist(),
+            "note": "a separate process pinned to one core (os.sched_setaffinity) with one XLA CPU device; the NumPy loop runs in the "
+                    "same process on the same core, right before and after the JAX run"}))
+        return
+    one_core["same_members_fell"] = one_core.pop("fell") == np.asarray(out["fell"]).reshape(-1).tolist()
+    print(f"one core (pinned process, one device): run {one_core['run_s']:.1f} s, {one_core['sim_steps_per_s']:,.0f} sim-steps/s, "
+          f"{one_core['speedup_vs_numpy_loop']:.0f}x the NumPy loop on that core; same members fell: {one_core['same_members_fell']}")
     print(f"QP-IRCLF sweep: {members} members x {steps} steps; first call (compile + run) {first:.1f} s, "
           f"run {run:.1f} s -> compile ~{first - run:.1f} s, {rate:,.0f} sim-steps/s; falls: {int(np.sum(out['fell']))}/{members}")
     sharded = {}
@@ -223,6 +248,7 @@ def main():
         "sharded": ({**sharded, "note": "the members split over one XLA CPU device per core; the NumPy loop is single-threaded "
                                         "and timed right before and after the sharded run"}
                     if sharded else {}),
+        "one_core": one_core,
         "environment": {"jax": jax.__version__, "device": str(jax.devices()[0]), "python": platform.python_version(),
                         "cpu_count": os.cpu_count(), "date": time.strftime("%Y-%m-%d")},
     }

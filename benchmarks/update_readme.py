@@ -58,10 +58,22 @@ def rows():
         xd = arclf.get("jax_forward_xla_defaults")
         defaults = (f"; with XLA's default compile options {xd['speedup_vs_numpy_loop']:.0f}× (the library's "
                     f"`compiler_options()` are {xd['library_options_gain']:.2f}× faster, paired)") if xd else ""
-        out.append(f"| QP-ARCLF {arclf['grid']} surface, {arclf['t_final']:g} s at {1 / arclf['dt']:g} Hz, float64 | "
+        unpinned = f", one device of a {arclf['sharded']['devices']}-device process, unpinned" if arclf.get("sharded") else ""
+        out.append(f"| QP-ARCLF {arclf['grid']} surface, {arclf['t_final']:g} s at {1 / arclf['dt']:g} Hz, float64{unpinned} | "
                    f"run {f['run_s']:.2f} s (compile {f['compile_s']:.1f} s), {f['sim_steps_per_s'] / 1e6:.2f} M sim-steps/s | "
                    f"**{arclf['speedup_vs_numpy_loop']:.0f}×** the NumPy per-step loop "
                    f"({arclf['numpy_per_step_loop']['us_per_step']:.0f} µs/step{rounds}{defaults}); {grads} | {where} |")
+        oc = arclf.get("one_core")
+        if oc:
+            oc_g = oc["reverse_mode_gradient"]
+            out.append(f"| QP-ARCLF {arclf['grid']} surface, float64, **one core** (a process pinned to one core, one XLA device) | "
+                       f"run {oc['run_s']:.2f} s (compile {oc['compile_s']:.1f} s), {oc['sim_steps_per_s'] / 1e6:.2f} M sim-steps/s | "
+                       f"**{oc['speedup_vs_numpy_loop']:.0f}×** the NumPy per-step loop on the same core "
+                       f"({oc['numpy_us_per_step']:.0f} µs/step; {min(oc['speedup_per_round']):.0f}–{max(oc['speedup_per_round']):.0f}× "
+                       f"by round; with XLA's default compile options {oc['xla_defaults']['speedup_vs_numpy_loop']:.0f}×); "
+                       f"reverse-mode gradient (checkpoint={oc_g['checkpoint']!r}) {oc_g['ratio_to_forward']:.1f}× its forward run "
+                       f"({min(oc_g['per_round_ratios']):.1f}–{max(oc_g['per_round_ratios']):.1f} by round) | "
+                       f"{arclf['environment']['device']}, core {oc.get('core', '?')} |")
         sh = arclf.get("sharded")
         if sh:
             s_per_round = sh.get("speedup_per_round")
@@ -75,10 +87,17 @@ def rows():
     ch3 = _load("ch3_sweep.json")
     if ch3 and not ch3.get("quick"):
         j = ch3["jax"]
+        ch3_unpinned = f", one device of a {ch3['sharded']['devices']}-device process, unpinned" if ch3.get("sharded") else ""
         out.append(f"| Ch.3 QP-IRCLF foot-leg sweep, {ch3['members']} members ({ch3['grid']}), {ch3['t_final']:g} s at "
-                   f"{1 / ch3['dt']:g} Hz, float64 | run {j['run_s']:.1f} s (compile ~{j['compile_s_estimate']:.0f} s), "
+                   f"{1 / ch3['dt']:g} Hz, float64{ch3_unpinned} | run {j['run_s']:.1f} s (compile ~{j['compile_s_estimate']:.0f} s), "
                    f"{j['sim_steps_per_s'] / 1e6:.2f} M sim-steps/s | **{ch3['speedup_vs_numpy_loop']:.0f}×** the NumPy per-step loop "
                    f"({ch3['numpy_per_step_loop']['note']}) | {ch3['environment']['device']}, {ch3['environment']['cpu_count']} cores |")
+        oc = ch3.get("one_core")
+        if oc:
+            out.append(f"| Ch.3 QP-IRCLF foot-leg sweep, same members, float64, **one core** (a process pinned to one core, one XLA "
+                       f"device) | run {oc['run_s']:.1f} s, {oc['sim_steps_per_s'] / 1e6:.2f} M sim-steps/s; falls {oc['falls']} "
+                       f"(same members: {oc['same_members_fell']}) | **{oc['speedup_vs_numpy_loop']:.0f}×** the NumPy per-step loop on "
+                       f"the same core | {ch3['environment']['device']}, core {oc.get('core', '?')} |")
         s = ch3.get("sharded") or {}
         if s:
             out.append(f"| Ch.3 QP-IRCLF foot-leg sweep, same members, sharded over {s['devices']} devices | run {s['run_s']:.1f} s, "
