@@ -34,7 +34,7 @@ from qpclbf_jax.certificates import rapid_exponential_clf  # noqa: E402
 from qpclbf_jax.controllers import QPARCLF  # noqa: E402
 from qpclbf_jax.plants import InvertedPendulum  # noqa: E402
 from qpclbf_jax.sim import SinusoidReference, simulate  # noqa: E402
-from qpclbf_jax.testing import numpy_arclf_loop  # noqa: E402
+from qpclbf_jax.testing import numpy_arclf_loop, straight_line_arclf_surface_cost  # noqa: E402
 
 # simulate(unroll=1): unrolling the inner scan makes this closed loop slower on CPU, forward and
 # (twice as much) reverse; measured 2026-12-15 (unroll 4: 37.6 ms, 1: 32.2 ms per simulated second).
@@ -147,8 +147,15 @@ def one_core_worker(quick, out, core):
     surface_cost, (dth, db) = build(t_final, dt, n)
     gains = jnp.array([2.0, 1.2, 1.0, 1.0])
     options = compiler_options()
+    # The same surface written out by hand as straight-line JAX (qpclbf_jax.testing): does the library's generic
+    # structure cost speed? Timed in the same rounds, forward and reverse (checkpointed steps, as the library's).
+    def straight_line(gains, dth, db, checkpoint=False):
+        return straight_line_arclf_surface_cost(gains, 1.0 + dth, 1.0 + db, t_final=t_final, dt=dt, checkpoint=checkpoint)
+
     fns = {"forward": jax.jit(surface_cost, compiler_options=options), "forward_xla_defaults": jax.jit(surface_cost),
-           "reverse": jax.jit(jax.grad(lambda g, a, b: surface_cost(g, a, b, checkpoint=GRADIENT_CHECKPOINT)), compiler_options=options)}
+           "reverse": jax.jit(jax.grad(lambda g, a, b: surface_cost(g, a, b, checkpoint=GRADIENT_CHECKPOINT)), compiler_options=options),
+           "straight_line_forward": jax.jit(straight_line, compiler_options=options),
+           "straight_line_reverse": jax.jit(jax.grad(lambda g, a, b: straight_line(g, a, b, checkpoint=True)), compiler_options=options)}
     compile_s, run_s, rounds = timed_side_by_side(fns, (gains, dth, db), rounds=ONE_CORE_ROUNDS,
                                                   python_fns={"numpy_subset": numpy_subset},
                                                   bracket=("forward", "forward_xla_defaults"), rotate=True)
@@ -163,6 +170,16 @@ def one_core_worker(quick, out, core):
                                                                     / r["forward_xla_defaults"] for r in rounds),
                          "library_options_gain": paired_ratio(rounds, "forward_xla_defaults", "forward")},
         "cost": float(fns["forward"](gains, dth, db)),
+        "straight_line": {
+            "forward_run_s": run_s["straight_line_forward"], "reverse_run_s": run_s["straight_line_reverse"],
+            "library_forward_speed_ratio": paired_ratio(rounds, "straight_line_forward", "forward"),
+            "library_reverse_speed_ratio": paired_ratio(rounds, "straight_line_reverse", "reverse"),
+            "reverse_ratio_to_its_forward": paired_ratio(rounds, "straight_line_reverse", "straight_line_forward"),
+            "abs_cost_diff": abs(float(fns["straight_line_forward"](gains, dth, db)) - float(fns["forward"](gains, dth, db))),
+            "max_rel_gradient_diff": float(jnp.max(jnp.abs(fns["straight_line_reverse"](gains, dth, db) - fns["reverse"](gains, dth, db))
+                                                   / jnp.abs(fns["reverse"](gains, dth, db)))),
+            "note": "qpclbf_jax.testing.straight_line_arclf_surface_cost: the same closed loop hand-written as scalar code per cell "
+                    "(no library code); *_speed_ratio > 1 means the library is faster (paired per round)"},
         "reverse_mode_gradient": {"compile_s": compile_s["reverse"], "run_s": run_s["reverse"],
                                   "ratio_to_forward": paired_ratio(rounds, "reverse", "forward"),
                                   "per_round_ratios": [r["reverse"] / r["forward"] for r in rounds],
@@ -287,6 +304,11 @@ def main():
     print(f"one core (pinned process, one device): run {one_core['run_s']:.3f} s, {one_core['speedup_vs_numpy_loop']:.0f}x the "
           f"NumPy loop on that core (rounds {min(one_core['speedup_per_round']):.0f}-{max(one_core['speedup_per_round']):.0f}x); "
           f"reverse-mode {one_core['reverse_mode_gradient']['ratio_to_forward']:.2f}x its forward")
+    sl = one_core["straight_line"]
+    print(f"  hand-written straight-line JAX of the same loop: forward {sl['forward_run_s']:.3f} s, reverse {sl['reverse_run_s']:.3f} s "
+          f"({sl['reverse_ratio_to_its_forward']:.2f}x); the library is {sl['library_forward_speed_ratio']:.2f}x (forward) and "
+          f"{sl['library_reverse_speed_ratio']:.2f}x (reverse) as fast; cost diff {sl['abs_cost_diff']:.1e}, gradient rel diff "
+          f"{sl['max_rel_gradient_diff']:.1e}")
     if sharded:
         print(f"sharded over {sharded['devices']} devices: run {sharded['run_s']:.3f} s, {sharded['speedup_vs_numpy_loop']:.0f}x the "
               f"NumPy loop; reverse-mode {sharded['reverse_mode_gradient']['ratio_to_forward']:.2f}x its forward")

@@ -72,7 +72,12 @@ def rows():
                        f"({oc['numpy_us_per_step']:.0f} µs/step; {min(oc['speedup_per_round']):.0f}–{max(oc['speedup_per_round']):.0f}× "
                        f"by round; with XLA's default compile options {oc['xla_defaults']['speedup_vs_numpy_loop']:.0f}×); "
                        f"reverse-mode gradient (checkpoint={oc_g['checkpoint']!r}) {oc_g['ratio_to_forward']:.1f}× its forward run "
-                       f"({min(oc_g['per_round_ratios']):.1f}–{max(oc_g['per_round_ratios']):.1f} by round) | "
+                       f"({min(oc_g['per_round_ratios']):.1f}–{max(oc_g['per_round_ratios']):.1f} by round)"
+                       + (f"; the same loop hand-written as straight-line JAX (`testing.straight_line_arclf_surface_cost`, no "
+                          f"library code) is {oc['straight_line']['library_forward_speed_ratio']:.2f}× slower forward and "
+                          f"{oc['straight_line']['library_reverse_speed_ratio']:.2f}× slower in reverse mode "
+                          f"({oc['straight_line']['reverse_ratio_to_its_forward']:.1f}× its own forward)" if oc.get("straight_line") else "")
+                       + " | "
                        f"{arclf['environment']['device']}, core {oc.get('core', '?')} |")
         sh = arclf.get("sharded")
         if sh:

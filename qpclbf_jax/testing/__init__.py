@@ -1,7 +1,9 @@
-"""Independent references used by the tests and benchmarks (NumPy, no JAX)."""
+"""Independent references used by the tests and benchmarks: NumPy per-step loops, and one hand-written JAX
+formulation (`straight_line_arclf_surface_cost`) that shares no code with the library."""
 
 from ._numpy_ch2 import (
     care_double_integrator as care_double_integrator,
     numpy_arclf_loop as numpy_arclf_loop,
     numpy_baseline_loop as numpy_baseline_loop,
 )
+from ._straight_line_arclf import straight_line_arclf_surface_cost as straight_line_arclf_surface_cost
