@@ -6,10 +6,11 @@ On CPU, jaxlib 0.10's XLA hands such dots to YNNPACK fusions by default
 elementwise neighbours, and with several CPU devices the calls also compete for threads. XLA's own
 dot emitter is faster on these shapes. Measured on this project's 2-core CPU (2026-12-15):
 
-- QP-ARCLF 121-cell surface, one device, compiles alternating in one process: 36.2 → 33.4 ms per
-  simulated second pinned to one core; 1.15× and 1.26× in the paired rounds of two full runs of
-  `bench_arclf_surface.py`;
-- the same surface over two CPU devices (`shard_map`): 16.1 → 13.4 ms; 1.14× and 1.21× paired;
+- QP-ARCLF 121-cell surface, one device of a two-device process, compiles alternating in one
+  process: 36.2 → 33.4 ms per simulated second; 1.15–1.26× in the paired rounds of four full runs of
+  `bench_arclf_surface.py`; in a process pinned to one core with one device (its "one core" rows,
+  about 20 ms per simulated second) 1.09× and 1.12×;
+- the same surface over two CPU devices (`shard_map`): 16.1 → 13.4 ms; 1.14–1.37× paired;
 - the Chapter 3 foot-leg sweep and the Chapter 4 flexible-joint sweep: no difference beyond the
   machine's noise (Ch.4: 0.397 s vs 0.407 s for 100 members × 2 s), and so is the 10,000-member
   QP-ARCLF Monte Carlo with measurement noise (179.9 s on one device, 179 s with XLA's defaults).
