@@ -132,6 +132,40 @@ def numpy_qp_irclf(t_final, dt=1e-3, delta=0.4, push=30.0):
     return x
 
 
+def plant_only_ns_per_member_step(plant, x0, members, t_final=10.0):
+    """The foot-leg under the library's RK4 with a PD law in place of QP-IRCLF (no filter, learning or QP).
+
+    A lower bound on the cost of one member-step of the sweep: against the NumPy QP-IRCLF loop, no controller could
+    take the ratio above (NumPy time per step) / (this).
+    """
+    from qpclbf_jax import jit
+    from qpclbf_jax.controllers import AbstractController, Diagnostics
+    from qpclbf_jax.sim import simulate
+
+    class PD(AbstractController):
+        gain: jax.Array
+
+        def init(self, t0, x0):
+            return (), ()
+
+        def sample(self, t, x, continuous, discrete):
+            u = jnp.clip(-self.gain * (x[2] - 0.175 * jnp.sin(0.5 * t)) - 20.0 * x[5], -150.0, 150.0)
+            z = jnp.zeros((1,), x.dtype)
+            return jnp.reshape(u, (1,)), discrete, Diagnostics(z, z, z[0], z, z[0], jnp.asarray(0, jnp.int32), jnp.zeros((0,), x.dtype), z + 150.0)
+
+    run = jit(jax.vmap(lambda gain: simulate(plant, PD(gain), x0, t_final=t_final, dt=1e-3, save_every=round(t_final / 1e-3)).metrics.rmse))
+    gains = jnp.linspace(100.0, 200.0, members)
+    jax.block_until_ready(run(gains))
+    best = min(_timed(lambda: jax.block_until_ready(run(gains))) for _ in range(3))
+    return best / (members * round(t_final / 1e-3)) * 1e9
+
+
+def _timed(fn):
+    start = time.perf_counter()
+    fn()
+    return time.perf_counter() - start
+
+
 def main():
     parser = argparse.ArgumentParser()
     parser.add_argument("--members-unc", type=int, default=11)
@@ -187,7 +221,9 @@ def main():
     rate = members * steps / run
     if args.one_core_worker:
         np_rate = 0.5 * (np_before + np_after)
+        plant_ns = plant_only_ns_per_member_step(plant, x0, members, t_final=min(10.0, args.t_final))
         Path(args.one_core_worker).write_text(json.dumps({
+            "plant_only_ns_per_member_step": plant_ns, "ratio_cap_from_plant_alone": 1e9 / np_rate / plant_ns,
             "devices": len(jax.devices()), "affinity": sorted(os.sched_getaffinity(0)), "first_call_s": first, "run_s": run,
             "sim_steps_per_s": rate, "numpy_sim_steps_per_s_before_after": [np_before, np_after],
             "speedup_vs_numpy_loop": rate / np_rate, "falls": int(np.sum(out["fell"])),
@@ -197,7 +233,9 @@ def main():
         return
     one_core["same_members_fell"] = one_core.pop("fell") == np.asarray(out["fell"]).reshape(-1).tolist()
     print(f"one core (pinned process, one device): run {one_core['run_s']:.1f} s, {one_core['sim_steps_per_s']:,.0f} sim-steps/s, "
-          f"{one_core['speedup_vs_numpy_loop']:.0f}x the NumPy loop on that core; same members fell: {one_core['same_members_fell']}")
+          f"{one_core['speedup_vs_numpy_loop']:.0f}x the NumPy loop on that core; same members fell: {one_core['same_members_fell']}; "
+          f"the plant alone (RK4 + PD) {one_core['plant_only_ns_per_member_step']:.0f} ns per member-step caps that ratio at "
+          f"{one_core['ratio_cap_from_plant_alone']:.0f}x")
     print(f"QP-IRCLF sweep: {members} members x {steps} steps; first call (compile + run) {first:.1f} s, "
           f"run {run:.1f} s -> compile ~{first - run:.1f} s, {rate:,.0f} sim-steps/s; falls: {int(np.sum(out['fell']))}/{members}")
     sharded = {}

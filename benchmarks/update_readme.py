@@ -102,7 +102,10 @@ def rows():
             out.append(f"| Ch.3 QP-IRCLF foot-leg sweep, same members, float64, **one core** (a process pinned to one core, one XLA "
                        f"device) | run {oc['run_s']:.1f} s, {oc['sim_steps_per_s'] / 1e6:.2f} M sim-steps/s; falls {oc['falls']} "
                        f"(same members: {oc['same_members_fell']}) | **{oc['speedup_vs_numpy_loop']:.0f}×** the NumPy per-step loop on "
-                       f"the same core | {ch3['environment']['device']}, core {oc.get('core', '?')} |")
+                       f"the same core" + (f"; the plant alone (the foot-leg under RK4 with a PD law instead of QP-IRCLF) takes "
+                                           f"{oc['plant_only_ns_per_member_step']:.0f} ns per member-step, which caps this ratio at "
+                                           f"{oc['ratio_cap_from_plant_alone']:.0f}× for any controller" if "plant_only_ns_per_member_step" in oc else "")
+                       + f" | {ch3['environment']['device']}, core {oc.get('core', '?')} |")
         s = ch3.get("sharded") or {}
         if s:
             out.append(f"| Ch.3 QP-IRCLF foot-leg sweep, same members, sharded over {s['devices']} devices | run {s['run_s']:.1f} s, "
