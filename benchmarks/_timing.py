@@ -70,7 +70,7 @@ def paired_ratio(per_round, numerator, denominator):
 
 
 def run_on_one_core(script, *args, timeout=3600):
-    """Run `python script *args --one-core-worker OUT --worker-core N` (one XLA CPU device); return OUT's JSON.
+    """Run `python script *args --one-core-worker OUT --worker-core N` (one XLA CPU device); return OUT's JSON or None.
 
     The worker must call `pin_to_core(N)` before it first uses JAX.
 
@@ -87,6 +87,9 @@ def run_on_one_core(script, *args, timeout=3600):
     import sys
     import tempfile
 
+    if not hasattr(os, "sched_setaffinity"):  # Linux only: elsewhere the per-core rows are left out
+        print("run_on_one_core: os.sched_setaffinity is not available here; no per-core rows")
+        return None
     core = max(os.sched_getaffinity(0))
     env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=1"}
     with tempfile.TemporaryDirectory() as tmp:

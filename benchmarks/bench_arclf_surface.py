@@ -227,7 +227,8 @@ def main():
     b_compile, b_run = compile_s["reverse"], run_s["reverse"]
     j_compile, j_run = compile_s["forward_mode"], run_s["forward_mode"]
     grad_agreement = float(jnp.max(jnp.abs(forward_mode(gains, dth, db) - backward(gains, dth, db))))
-    one_core["abs_cost_diff_vs_this_process"] = abs(one_core["cost"] - float(forward(gains, dth, db)))
+    if one_core:
+        one_core["abs_cost_diff_vs_this_process"] = abs(one_core["cost"] - float(forward(gains, dth, db)))
     sharded = {}
     if len(jax.devices()) > 1:
         sdth, sdb, sweight = shard_batch(dth, db, jnp.ones_like(dth))
@@ -301,14 +302,15 @@ def main():
           f"(median of per-round ratios {[round(x, 2) for x in report['reverse_mode_gradient']['per_round_ratios']]}; compile {b_compile:.1f} s)")
     print(f"forward-mode gradient: run {j_run:.3f} s = {report['forward_mode_gradient']['ratio_to_forward']:.2f}x the forward run "
           f"(max |diff| {grad_agreement:.1e})")
-    print(f"one core (pinned process, one device): run {one_core['run_s']:.3f} s, {one_core['speedup_vs_numpy_loop']:.0f}x the "
-          f"NumPy loop on that core (rounds {min(one_core['speedup_per_round']):.0f}-{max(one_core['speedup_per_round']):.0f}x); "
-          f"reverse-mode {one_core['reverse_mode_gradient']['ratio_to_forward']:.2f}x its forward")
-    sl = one_core["straight_line"]
-    print(f"  hand-written straight-line JAX of the same loop: forward {sl['forward_run_s']:.3f} s, reverse {sl['reverse_run_s']:.3f} s "
-          f"({sl['reverse_ratio_to_its_forward']:.2f}x); the library is {sl['library_forward_speed_ratio']:.2f}x (forward) and "
-          f"{sl['library_reverse_speed_ratio']:.2f}x (reverse) as fast; cost diff {sl['abs_cost_diff']:.1e}, gradient rel diff "
-          f"{sl['max_rel_gradient_diff']:.1e}")
+    if one_core:
+        print(f"one core (pinned process, one device): run {one_core['run_s']:.3f} s, {one_core['speedup_vs_numpy_loop']:.0f}x the "
+              f"NumPy loop on that core (rounds {min(one_core['speedup_per_round']):.0f}-{max(one_core['speedup_per_round']):.0f}x); "
+              f"reverse-mode {one_core['reverse_mode_gradient']['ratio_to_forward']:.2f}x its forward")
+        sl = one_core["straight_line"]
+        print(f"  hand-written straight-line JAX of the same loop: forward {sl['forward_run_s']:.3f} s, reverse {sl['reverse_run_s']:.3f} s "
+              f"({sl['reverse_ratio_to_its_forward']:.2f}x); the library is {sl['library_forward_speed_ratio']:.2f}x (forward) and "
+              f"{sl['library_reverse_speed_ratio']:.2f}x (reverse) as fast; cost diff {sl['abs_cost_diff']:.1e}, gradient rel diff "
+              f"{sl['max_rel_gradient_diff']:.1e}")
     if sharded:
         print(f"sharded over {sharded['devices']} devices: run {sharded['run_s']:.3f} s, {sharded['speedup_vs_numpy_loop']:.0f}x the "
               f"NumPy loop; reverse-mode {sharded['reverse_mode_gradient']['ratio_to_forward']:.2f}x its forward")

@@ -231,11 +231,12 @@ def main():
             "note": "a separate process pinned to one core (os.sched_setaffinity) with one XLA CPU device; the NumPy loop runs in the "
                     "same process on the same core, right before and after the JAX run"}))
         return
-    one_core["same_members_fell"] = one_core.pop("fell") == np.asarray(out["fell"]).reshape(-1).tolist()
-    print(f"one core (pinned process, one device): run {one_core['run_s']:.1f} s, {one_core['sim_steps_per_s']:,.0f} sim-steps/s, "
-          f"{one_core['speedup_vs_numpy_loop']:.0f}x the NumPy loop on that core; same members fell: {one_core['same_members_fell']}; "
-          f"the plant alone (RK4 + PD) {one_core['plant_only_ns_per_member_step']:.0f} ns per member-step caps that ratio at "
-          f"{one_core['ratio_cap_from_plant_alone']:.0f}x")
+    if one_core:
+        one_core["same_members_fell"] = one_core.pop("fell") == np.asarray(out["fell"]).reshape(-1).tolist()
+        print(f"one core (pinned process, one device): run {one_core['run_s']:.1f} s, {one_core['sim_steps_per_s']:,.0f} sim-steps/s, "
+              f"{one_core['speedup_vs_numpy_loop']:.0f}x the NumPy loop on that core; same members fell: {one_core['same_members_fell']}; "
+              f"the plant alone (RK4 + PD) {one_core['plant_only_ns_per_member_step']:.0f} ns per member-step caps that ratio at "
+              f"{one_core['ratio_cap_from_plant_alone']:.0f}x")
     print(f"QP-IRCLF sweep: {members} members x {steps} steps; first call (compile + run) {first:.1f} s, "
           f"run {run:.1f} s -> compile ~{first - run:.1f} s, {rate:,.0f} sim-steps/s; falls: {int(np.sum(out['fell']))}/{members}")
     sharded = {}
