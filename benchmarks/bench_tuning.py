@@ -2,7 +2,10 @@
 gradient time against the forward run, and the memory of a 100 s × 1 kHz gradient with and without
 `simulate(checkpoint=True)`.
 
-    python benchmarks/bench_tuning.py [--quick] [--parts worst,ratio,memory] [--out benchmarks/results/tuning.json]
+    python benchmarks/bench_tuning.py [--quick] [--parts worst,ratio,ratio_one_core,memory] [--out benchmarks/results/tuning.json]
+
+`ratio_one_core` measures the same ratios in a separate process pinned to one core with one XLA device
+(`_timing.run_on_one_core`).
 """
 
 import argparse
@@ -20,7 +23,7 @@ jax.config.update("jax_enable_x64", True)
 import equinox as eqx  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-from _timing import paired_ratio, timed_side_by_side  # noqa: E402  (benchmarks/, the script's folder)
+from _timing import paired_ratio, pin_to_core, run_on_one_core, timed_side_by_side  # noqa: E402  (benchmarks/, the script's folder)
 
 from qpclbf_jax import compiler_options  # noqa: E402
 from qpclbf_jax.certificates import rapid_exponential_clf  # noqa: E402
@@ -169,16 +172,26 @@ def gradient_memory(t_final):
 def main():
     parser = argparse.ArgumentParser()
     parser.add_argument("--quick", action="store_true")
-    parser.add_argument("--parts", default="worst,ratio,memory")
+    parser.add_argument("--parts", default="worst,ratio,ratio_one_core,memory")
     parser.add_argument("--out", default=str(Path(__file__).parent / "results" / "tuning.json"))
+    parser.add_argument("--one-core-worker", metavar="OUT", help=argparse.SUPPRESS)  # internal: see ratio_one_core
+    parser.add_argument("--worker-core", type=int, help=argparse.SUPPRESS)
     args = parser.parse_args()
+    sizes = (5.0, 2) if args.quick else (30.0, 11)
+    if args.one_core_worker:
+        pin_to_core(args.worker_core)
+        Path(args.one_core_worker).write_text(json.dumps({**gradient_ratio(*sizes), "devices": len(jax.devices()),
+                                                          "affinity": sorted(os.sched_getaffinity(0))}))
+        return
     parts = args.parts.split(",")
     path = Path(args.out)
     report = json.loads(path.read_text()) if path.exists() else {}
     if "worst" in parts:
         report["worst_case_vs_grid"] = worst_case_vs_grid(*((5.0, 5) if args.quick else (30.0, 11)))
     if "ratio" in parts:
-        report["gradient_vs_forward"] = gradient_ratio(*((5.0, 2) if args.quick else (30.0, 11)))
+        report["gradient_vs_forward"] = gradient_ratio(*sizes)
+    if "ratio_one_core" in parts:
+        report["gradient_vs_forward_one_core"] = run_on_one_core(Path(__file__), *(["--quick"] if args.quick else []))
     if "memory" in parts:
         report["long_horizon_gradient_memory"] = gradient_memory(10.0 if args.quick else 100.0)
     report["environment"] = {"jax": jax.__version__, "device": str(jax.devices()[0]), "python": platform.python_version(),

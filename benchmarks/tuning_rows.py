@@ -44,6 +44,12 @@ def rows():
         ratios = ", ".join(f"{k}: {v['ratio_gradient_to_forward']:.1f}×" for k, v in g["results"].items())
         device = tuning["environment"]["device"]
         out.append(f"| reverse-mode gradient vs forward, {g['cost']} | {ratios} | target ≤ 5× | {device} |")
+    if tuning and tuning.get("gradient_vs_forward_one_core"):
+        g = tuning["gradient_vs_forward_one_core"]
+        ratios = ", ".join(f"{k}: {v['ratio_gradient_to_forward']:.1f}× ({min(v['per_round_ratios']):.1f}–"
+                           f"{max(v['per_round_ratios']):.1f})" for k, v in g["results"].items())
+        out.append(f"| the same, **one core** (a process pinned to one core, one XLA device) | {ratios} | target ≤ 5× | "
+                   f"{tuning['environment']['device']}, core {g.get('core', '?')} |")
     mc = _load(RESULTS / "montecarlo.json")
     if mc:
         s, p = mc["single_device"], mc["sharded_4_devices"]
