@@ -108,4 +108,5 @@ def pin_to_core(core):
 
     os.sched_setaffinity(0, {core})
     if len(jax.devices()) != 1:
-        raise RuntimeError(f"one-core worker: expected one XLA device, got {jax.devices()} (XLA_FLAGS={os.environ.get('XLA_FLAGS')!r})")
+        raise RuntimeError(f"one-core worker: expected one XLA device, got {jax.devices()} "
+                           f"(XLA_FLAGS={os.environ.get('XLA_FLAGS')!r})")

@@ -45,7 +45,8 @@ def library_cost(gains):
 
 @jax.jit
 def reference_cost(gains):
-    return straight_line_arclf_surface_cost(gains, jnp.asarray(1.0 + DTH), jnp.asarray(1.0 + DB), t_final=T_FINAL, checkpoint=True)
+    return straight_line_arclf_surface_cost(gains, jnp.asarray(1.0 + DTH), jnp.asarray(1.0 + DB), t_final=T_FINAL,
+                                            checkpoint=True)
 
 
 def test_stack_fills_and_replaces_within_the_horizon():

@@ -114,7 +114,7 @@ class QPCLBF(AbstractController):
         return (), ()
 
     def sample(self, t, x, continuous, discrete):
-        """(2.6) with $v_{opt}$ from (2.63), $\\hat\\varepsilon_e = 0$."""
+        r"""(2.6) with $v_{opt}$ from (2.63), $\hat\varepsilon_e = 0$."""
         xi, y_d_ddot = tracking_error_state(self.reference, t, x)
         v_ad = self.model.drift(x)
         lower, upper, h = velocity_zcbf_interval(

@@ -35,15 +35,15 @@ def _safe_norm(v):
 
 
 class NNDiscreteState(eqx.Module):
-    """Discrete state of the NN-CL inner layer.
+    r"""Discrete state of the NN-CL inner layer.
 
     Attributes:
-        stack: History stack of $(z_i, \\hat M_i)$.
+        stack: History stack of $(z_i, \hat M_i)$.
         pending_input: $z_{k-1}$.
         pending_velocity, pending_control, pending_time: $x_{2,k-1}$, $u^*_{k-1}$, $t_{k-1}$.
         pending_valid: A previous sample exists.
         last_control: $u^*_{k-1}$ (for $z_k$), 0 at $t_0$.
-        last_lumped: $\\hat M_{k-1}$ (for $\\hat\\varepsilon_e$ in the ZCBF rows), 0 at $t_0$.
+        last_lumped: $\hat M_{k-1}$ (for $\hat\varepsilon_e$ in the ZCBF rows), 0 at $t_0$.
         applied_input: $z$ with the applied $u^*_k$, used by the law inside the interval.
     """
 
@@ -122,7 +122,7 @@ class QPARCLBF(AbstractController):
         return Z, sigma, dsigma
 
     def network(self, W1, W2, z):
-        """$\\hat W_2^T\\sigma(\\hat W_1^Tz)$."""
+        r"""$\hat W_2^T\sigma(\hat W_1^Tz)$."""
         return jnp.dot(W2, self._hidden(W1, z)[1])
 
     def network_input(self, x, u_star):
@@ -130,7 +130,7 @@ class QPARCLBF(AbstractController):
         return jnp.stack([jnp.asarray(self.bias_input, x.dtype), x[0], x[1], jnp.asarray(u_star, x.dtype)])
 
     def init(self, t0, x0):
-        """$\\hat W(0)$; an empty stack; no pending sample."""
+        r"""$\hat W(0)$; an empty stack; no pending sample."""
         dtype = x0.dtype
         zero = jnp.zeros((), dtype)
         discrete = NNDiscreteState(HistoryStack.empty(self.capacity, (1, 4), dtype), jnp.zeros((4,), dtype), zero, zero,

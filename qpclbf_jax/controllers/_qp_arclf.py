@@ -41,13 +41,13 @@ class PendingSample(eqx.Module):
 
 
 class CLDiscreteState(eqx.Module):
-    """Discrete state of the CL inner layer.
+    r"""Discrete state of the CL inner layer.
 
     Attributes:
-        stack: The history stack $(\\Phi_i, \\hat f_i)$.
+        stack: The history stack $(\Phi_i, \hat f_i)$.
         pending: The previous sample (difference mode).
         smoother: The fixed-point smoother (smoother mode; `None` in difference mode).
-        smoothing_regressor: $\\Phi$ at the fixed point being smoothed (`None` in difference mode).
+        smoothing_regressor: $\Phi$ at the fixed point being smoothed (`None` in difference mode).
         smoothing_control: $u$ applied at that fixed point (`None` in difference mode).
     """
 
@@ -113,7 +113,7 @@ class QPARCLF(AbstractController):
             raise ValueError(f"{name}.capacity must be an int >= 1, got {self.capacity!r}.")
 
     def init(self, t0, x0):
-        """$\\hat\\theta(0)$; an empty stack; no pending sample."""
+        r"""$\hat\theta(0)$; an empty stack; no pending sample."""
         dtype = x0.dtype
         r = self.theta0.shape[0]
         theta0 = self.theta0.astype(dtype)

@@ -45,17 +45,17 @@ _QP_METHOD = "enumerate"
 
 
 class ActiveSpaceState(eqx.Module):
-    """Discrete state of the Chapter 3 controllers.
+    r"""Discrete state of the Chapter 3 controllers.
 
     Attributes:
         smoother: Kalman filter augmented with the pending fixed point (Remark 17).
-        u_prev: The input applied on the previous interval ($\\hat U = \\mathrm{diag}(u_{k-1})$).
-        estimate: $\\hat\\Upsilon$ (proposed), $\\hat\\vartheta$ (adaptive QP-RCLF) or the frozen $\\vartheta_{nom}$.
+        u_prev: The input applied on the previous interval ($\hat U = \mathrm{diag}(u_{k-1})$).
+        estimate: $\hat\Upsilon$ (proposed), $\hat\vartheta$ (adaptive QP-RCLF) or the frozen $\vartheta_{nom}$.
         robust_gain: $K_r$ at this sample.
-        stack: Recorded points $(\\tilde\\Psi_i, T_i)$.
+        stack: Recorded points $(\tilde\Psi_i, T_i)$.
         pending_u: Input applied at the pending fixed point.
-        v_ad: The adaptive term used at this sample ($\\hat\\xi$).
-        acceleration: The filtered $\\hat{\\ddot q}$ at this sample.
+        v_ad: The adaptive term used at this sample ($\hat\xi$).
+        acceleration: The filtered $\hat{\ddot q}$ at this sample.
         step: Sample counter.
     """
 

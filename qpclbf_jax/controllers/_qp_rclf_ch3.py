@@ -73,7 +73,7 @@ class AdaptiveQPRCLF(AbstractController):
         return initial_state(self, t0, x0, theta, self.robust_gain, (self.model.num_active, theta.shape[0]))
 
     def sample(self, t, x, continuous, discrete):
-        """Spec §4.7 with $\\hat\\Psi = Y$ and a constant $K_r$."""
+        r"""Spec §4.7 with $\hat\Psi = Y$ and a constant $K_r$."""
         return active_space_sample(self, "physical", False, t, x, discrete)
 
 
@@ -109,5 +109,5 @@ class QPRCLF(AbstractController):
         return initial_state(self, t0, x0, theta, self.robust_gain, (self.model.num_active, theta.shape[0]))
 
     def sample(self, t, x, continuous, discrete):
-        """Spec §4.7 with $v_{ad} = Y\\vartheta_{nom}$, no adaptation."""
+        r"""Spec §4.7 with $v_{ad} = Y\vartheta_{nom}$, no adaptation."""
         return active_space_sample(self, "none", False, t, x, discrete)

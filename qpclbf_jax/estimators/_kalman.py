@@ -34,7 +34,7 @@ def _discrete_model(dt, q_jerk, dtype):
 
 
 class KalmanState(eqx.Module):
-    """Per-coordinate mean `(n, 3)` and covariance `(n, 3, 3)` of $[q, \\dot q, \\ddot q]$."""
+    r"""Per-coordinate mean `(n, 3)` and covariance `(n, 3, 3)` of $[q, \dot q, \ddot q]$."""
 
     mean: Float[Array, "n 3"]
     cov: Float[Array, "n 3 3"]
@@ -57,13 +57,13 @@ class SmootherState(eqx.Module):
 
 
 class KinematicKalmanFilter(eqx.Module):
-    """Constant-acceleration Kalman filter and fixed-point smoother (spec Ch.2 §4.4, Ch.3 (3.9)).
+    r"""Constant-acceleration Kalman filter and fixed-point smoother (spec Ch.2 §4.4, Ch.3 (3.9)).
 
     Attributes:
         dt: Sample period.
         jerk_intensity: $q_j$ (default 10).
-        position_std: $\\sigma_1$ (default 1e-3).
-        velocity_std: $\\sigma_2$ (default 1e-3).
+        position_std: $\sigma_1$ (default 1e-3).
+        velocity_std: $\sigma_2$ (default 1e-3).
         lag: $L$, the samples of look-ahead of the fixed-point smoother (static, default 20).
     """
 
@@ -112,7 +112,7 @@ class KinematicKalmanFilter(eqx.Module):
         return mean, cov
 
     def update(self, state: KalmanState, q: Float[Array, " n"], qdot: Float[Array, " n"]) -> KalmanState:
-        """Predict one sample and update with the measurement $[q, \\dot q]$."""
+        r"""Predict one sample and update with the measurement $[q, \dot q]$."""
         A, Q = self._model(state.mean.dtype)
         H = jnp.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]], dtype=state.mean.dtype)
         y = jnp.stack([q, qdot], axis=-1)
@@ -130,17 +130,18 @@ class KinematicKalmanFilter(eqx.Module):
     def smoother_update(
         self, state: SmootherState, q: Float[Array, " n"], qdot: Float[Array, " n"], start: Bool[Array, ""]
     ) -> tuple[SmootherState, Bool[Array, ""], Float[Array, "n 3"], Float[Array, "n 3"]]:
-        """One sample of the augmented filter.
+        r"""One sample of the augmented filter.
 
         Args:
             state: Current state.
-            q, qdot: The measurement at this sample.
+            q: The measured positions at this sample.
+            qdot: The measured velocities at this sample.
             start: Make this sample the fixed point (ignored while one is pending).
 
         Returns:
             `(state, done, smoothed, filtered)`: `done` is True at the sample where the fixed point
-            has been smoothed over `lag` samples; `smoothed` is then $\\hat s_{j|j+L}$ (per
-            coordinate $[q, \\dot q, \\ddot q]$); `filtered` is always the causal $\\hat s_{k|k}$.
+            has been smoothed over `lag` samples; `smoothed` is then $\hat s_{j|j+L}$ (per
+            coordinate $[q, \dot q, \ddot q]$); `filtered` is always the causal $\hat s_{k|k}$.
         """
         dtype = state.mean.dtype
         A3, Q3 = self._model(dtype)

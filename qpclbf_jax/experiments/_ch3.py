@@ -142,7 +142,7 @@ register_controller("qp_rclf", ControllerType(
 
 # --------------------------------------------------------------------------------------------- analysis
 def measurement_noise(plant, position_std=1e-4, velocity_std=1e-3, dt=1e-3, seed=0):
-    """White noise on $[q, \\dot q]$ (spec §9 #14, #28)."""
+    r"""White noise on $[q, \dot q]$ (spec §9 #14, #28)."""
     n = plant.num_dof
     return GaussianNoise(jax.random.PRNGKey(seed), jnp.asarray([position_std] * n + [velocity_std] * n), dt)
 
@@ -254,8 +254,10 @@ def run_table(scenario, out_dir: Path, progress):
 
 
 def plot_ch3(scenario, plant, model, reference, trajectories, out_dir: Path) -> list[str]:
-    """Thesis-style figures: Fig. 3.3 / 3.6 (states, quasi-static trajectories, phase portrait, torque) and
-    Fig. 3.4 (K_r with its bound (3.36), ξ vs ξ̂).
+    """Thesis-style figures of Figs. 3.3, 3.4 and 3.6.
+
+    Fig. 3.3 / 3.6: states, quasi-static trajectories, phase portrait, torque; Fig. 3.4: K_r with its bound
+    (3.36), ξ vs ξ̂.
     """
     import matplotlib
 
@@ -326,9 +328,9 @@ def plot_ch3(scenario, plant, model, reference, trajectories, out_dir: Path) -> 
 # --------------------------------------------------------------------------------------------- sweep
 def sweep_members(plant, controller, x0, reference_model, uncertainties, pushes, *, t_final, dt, push_start=(30.0, 60.0),
                   push_duration=0.1, noise=None, save_every=10, kind="augmented"):
-    """Outcomes over the uncertainty × push grid, one vmapped call (flattened members).
+    r"""Outcomes over the uncertainty × push grid, one vmapped call (flattened members).
 
-    Member $(\\Delta, P)$: the plant is fixed (true values); the controller's model is `reference_model.scaled(1/(1+Δ))`;
+    Member $(\Delta, P)$: the plant is fixed (true values); the controller's model is `reference_model.scaled(1/(1+Δ))`;
     pushes $+P$ and $-P$ N·m on the active coordinate at `push_start` (spec §9 #11).
     """
     D, P = jnp.meshgrid(jnp.asarray(uncertainties), jnp.asarray(pushes), indexing="ij")

@@ -95,8 +95,9 @@ def _split_point(point):
 
 @register_runner("surface")
 def run_surface(scenario, out_dir: Path, progress: Progress):
-    """The surface runner: every variant over the sweep grid (plant uncertainty, controller gains,
-    disturbance parameters), one vmapped call per variant.
+    """The surface runner: every variant over the sweep grid, one vmapped call per variant.
+
+    The grid's axes may be plant uncertainty, controller gains and disturbance parameters.
     """
     plant0, model = build_plant(scenario.plant), build_plant(scenario.model)
     reference = build_reference(scenario.reference)

@@ -36,14 +36,14 @@ def _information(regressors, mask):
 
 
 def min_eigenvalue(H: Float[Array, "r r"], sweeps: int | None = None) -> Float[Array, ""]:
-    """Smallest eigenvalue of a small symmetric matrix, in straight-line elementwise code.
+    r"""Smallest eigenvalue of a small symmetric matrix, in straight-line elementwise code.
 
     `jnp.linalg.eigvalsh` is a LAPACK call on CPU whose per-call overhead dominates a closed
     loop that evaluates it `capacity + 1` times per sample; here r = 1, 2 use the closed form
     and larger r a fixed number of cyclic Jacobi sweeps (quadratically convergent), which XLA
     fuses and vmaps. The default `sweeps = min(r + 1, 8)` reaches round-off: on 3,000 random
     information matrices $Z^TZ$ with column scales over six decades, per r = 3..6 the largest
-    error was below 5e-16 of $\\lambda_{max}$ with r + 1 sweeps (and 2e-10 to 5e-5 with one fewer for r >= 4).
+    error was below 5e-16 of $\lambda_{max}$ with r + 1 sweeps (and 2e-10 to 5e-5 with one fewer for r >= 4).
     """
     r = H.shape[0]
     if r == 1:
@@ -85,10 +85,10 @@ def _sigma_min(regressors, mask):
 
 
 class HistoryStack(eqx.Module):
-    """Recorded data points of concurrent learning, with a validity mask.
+    r"""Recorded data points of concurrent learning, with a validity mask.
 
     Attributes:
-        regressors: $\\Phi_i$, shape `(capacity, q, r)`.
+        regressors: $\Phi_i$, shape `(capacity, q, r)`.
         targets: $y_i$, shape `(capacity, q)`.
         mask: Which slots hold a point.
         last: The regressor of the last point stored (reference of the novelty test).
@@ -132,11 +132,11 @@ class HistoryStack(eqx.Module):
         return jnp.sum(self.mask.astype(jnp.int32))
 
     def information(self) -> Float[Array, "r r"]:
-        """$H = \\sum_i \\Phi_i^T\\Phi_i$ over the stored points ($ZZ^T$ of Theorem 1)."""
+        r"""$H = \sum_i \Phi_i^T\Phi_i$ over the stored points ($ZZ^T$ of Theorem 1)."""
         return _information(self.regressors, self.mask)
 
     def sigma_min(self) -> Float[Array, ""]:
-        """$\\sqrt{\\lambda_{min}(H)}$: 0 until the stored regressors span $\\mathbb R^r$."""
+        r"""$\sqrt{\lambda_{min}(H)}$: 0 until the stored regressors span $\mathbb R^r$."""
         return _sigma_min(self.regressors, self.mask)
 
     def rank(self, rtol: float = 1e-8) -> Int[Array, ""]:
@@ -159,7 +159,7 @@ class HistoryStack(eqx.Module):
         return H @ parameters - b
 
     def residuals(self, parameters: Float[Array, " r"]) -> Float[Array, "m q"]:
-        """$\\Phi_i\\hat\\theta - y_i$ for every slot (zero in empty slots), with the *current* estimate."""
+        r"""$\Phi_i\hat\theta - y_i$ for every slot (zero in empty slots), with the *current* estimate."""
         predicted = jnp.einsum("mqr,r->mq", self.regressors, parameters)
         return jnp.where(self.mask[:, None], predicted - self.targets, 0.0)
 
@@ -170,12 +170,12 @@ class HistoryStack(eqx.Module):
         threshold: Float[Array, ""],
         enabled: Bool[Array, ""] = True,
     ) -> tuple["HistoryStack", Bool[Array, ""]]:
-        """Offer a candidate point; returns the new stack and whether it was stored.
+        r"""Offer a candidate point; returns the new stack and whether it was stored.
 
         Args:
-            regressor: $\\Phi_c$, shape `(q, r)` (a vector `(r,)` is read as `(1, r)`).
+            regressor: $\Phi_c$, shape `(q, r)` (a vector `(r,)` is read as `(1, r)`).
             target: $y_c$, shape `(q,)` (a scalar is read as `(1,)`).
-            threshold: $\\varepsilon$ of the novelty test.
+            threshold: $\varepsilon$ of the novelty test.
             enabled: If False the candidate is ignored (e.g. no smoothed target yet).
         """
         regressor = jnp.reshape(regressor, self.last.shape).astype(self.regressors.dtype)

@@ -54,13 +54,13 @@ class OverheadCrane(AbstractUnderactuatedPlant):
                 raise ValueError(f"OverheadCrane.{name} must be > 0, got {float(value)}.")
 
     def mass_matrix(self, q):
-        """(3.68) in the order $[\\theta, x]$."""
+        r"""(3.68) in the order $[\theta, x]$."""
         m, l = self.payload_mass, self.length
         c = m * l * jnp.cos(q[0])
         return jnp.stack([jnp.stack([m * l**2 + 0 * c, c]), jnp.stack([c, m + self.cart_mass + 0 * c])])
 
     def potential_energy(self, q):
-        """$-mgl\\cos\\theta$ (the cart moves horizontally)."""
+        r"""$-mgl\cos\theta$ (the cart moves horizontally)."""
         return -self.payload_mass * self.g * self.length * jnp.cos(q[0])
 
     def regressor(self, q, qdot, qddot):

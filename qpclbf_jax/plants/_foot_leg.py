@@ -78,7 +78,7 @@ class FootLeg(AbstractUnderactuatedPlant):
         return jnp.stack([m, s, s, s, a + self.I_f, a, s, a, a]).reshape(3, 3)
 
     def spring_deflections(self, q: Float[Array, " 3"]) -> Float[Array, " 2"]:
-        """$[y_r, y_l] = [y - \\delta\\sin\\theta,\\ y + \\delta\\sin\\theta]$."""
+        r"""$[y_r, y_l] = [y - \delta\sin\theta,\ y + \delta\sin\theta]$."""
         return jnp.stack([q[0] - self.delta * jnp.sin(q[1]), q[0] + self.delta * jnp.sin(q[1])])
 
     def contact_jacobian(self, q: Float[Array, " 3"]) -> Float[Array, "2 3"]:

@@ -49,11 +49,11 @@ class InvertedPendulum(AbstractSecondOrderPlant):
             raise ValueError(f"InvertedPendulum.b must be a scalar, got shape {jnp.shape(self.b)}.")
 
     def regressor(self, x):
-        """$\\Phi(x) = [\\sin x_1, x_2|x_2|]$."""
+        r"""$\Phi(x) = [\sin x_1, x_2|x_2|]$."""
         return _pendulum_basis(x)
 
     def drift(self, x):
-        """$f(x) = \\theta^T\\Phi(x)$."""
+        r"""$f(x) = \theta^T\Phi(x)$."""
         return jnp.dot(self.theta, self.regressor(x))
 
     def input_gain(self, x):

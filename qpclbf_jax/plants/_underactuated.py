@@ -51,7 +51,7 @@ class AbstractUnderactuatedPlant(AbstractPlant):
         r"""Potential energy $\mathcal V(q)$ (gravity and elastic)."""
 
     def nonconservative_force(self, q: Float[Array, " n"], qdot: Float[Array, " n"]) -> Float[Array, " n"]:
-        """Generalised non-conservative force other than $\\tau + d$ (dissipation); zero by default."""
+        r"""Generalised non-conservative force other than $\tau + d$ (dissipation); zero by default."""
         del qdot
         return jnp.zeros_like(q)
 
@@ -70,7 +70,7 @@ class AbstractUnderactuatedPlant(AbstractPlant):
         return self.num_dof - self.num_passive
 
     def split(self, x: Float[Array, " 2n"]) -> tuple[Float[Array, " n"], Float[Array, " n"]]:
-        """$(q, \\dot q)$ from the state."""
+        r"""$(q, \dot q)$ from the state."""
         n = self.num_dof
         return x[:n], x[n:]
 
@@ -89,7 +89,7 @@ class AbstractUnderactuatedPlant(AbstractPlant):
         return jax.grad(self.potential_energy)(q) - self.nonconservative_force(q, qdot)
 
     def input_matrix(self, dtype=float) -> Float[Array, "n na"]:
-        """$S$ with $\\tau = Su = [0; u]$ (3.2)."""
+        r"""$S$ with $\tau = Su = [0; u]$ (3.2)."""
         return jnp.zeros((self.num_dof, self.num_active), dtype).at[self.num_passive :].set(jnp.eye(self.num_active, dtype=dtype))
 
     def accelerations(self, q, qdot, u, d) -> Float[Array, " n"]:
@@ -99,7 +99,7 @@ class AbstractUnderactuatedPlant(AbstractPlant):
         return solve_spd(self.mass_matrix(q), rhs)  # M is symmetric positive definite (Property 1)
 
     def vector_field(self, t, x, u, d):
-        """$\\dot x = [\\dot q;\\ \\ddot q]$."""
+        r"""$\dot x = [\dot q;\ \ddot q]$."""
         del t
         q, qdot = self.split(x)
         return jnp.concatenate([qdot, self.accelerations(q, qdot, u, d).astype(x.dtype)])

@@ -22,7 +22,7 @@ class AbstractReference(eqx.Module):
         """$y_d(t)$."""
 
     def derivatives(self, t: Float[Array, ""], order: int = 2) -> tuple[Float[Array, " p"], ...]:
-        """$(y_d, \\dot y_d, \\ldots, y_d^{(order)})$ at `t`, by nested forward-mode autodiff."""
+        r"""$(y_d, \dot y_d, \ldots, y_d^{(order)})$ at `t`, by nested forward-mode autodiff."""
         fns = [self.value]
         for _ in range(order):
             prev = fns[-1]

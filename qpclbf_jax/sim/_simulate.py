@@ -18,10 +18,10 @@ from ._solvers import RK4
 
 
 class Trajectory(eqx.Module):
-    """Result of `simulate`.
+    r"""Result of `simulate`.
 
     Saved arrays have a leading time axis of length `num_steps // save_every` (sample instants
-    $t_0, t_{s}, t_{2s}, \\ldots$, states *before* the control of that sample is applied).
+    $t_0, t_{s}, t_{2s}, \ldots$, states *before* the control of that sample is applied).
 
     Attributes:
         ts: Saved sample times.

@@ -61,7 +61,7 @@ def grid_sweep(
             raise ValueError(f"grid_sweep: axis {name!r} must be a non-empty 1-D array, got shape {v.shape}.")
         values.append(v)
     mesh = jnp.meshgrid(*values, indexing="ij")
-    flat = {name: m.reshape(-1) for name, m in zip(names, mesh)}
+    flat = {name: m.reshape(-1) for name, m in zip(names, mesh, strict=True)}
     shape = tuple(int(v.shape[0]) for v in values)
 
     def run(points):
@@ -79,4 +79,4 @@ def grid_sweep(
 def grid_points(axes: Mapping[str, np.ndarray]) -> list[dict[str, float]]:
     """The grid as a list of dicts, row-major (the order of `grid_sweep`'s flattened batch)."""
     names = list(axes)
-    return [dict(zip(names, combo)) for combo in itertools.product(*(np.asarray(axes[n]).tolist() for n in names))]
+    return [dict(zip(names, combo, strict=True)) for combo in itertools.product(*(np.asarray(axes[n]).tolist() for n in names))]

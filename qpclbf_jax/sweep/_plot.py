@@ -26,7 +26,9 @@ def plot_surfaces(
         x_values: First grid axis (rows of Z).
         y_values: Second grid axis (columns of Z).
         surfaces: `(label, Z)` pairs.
-        x_label, y_label, z_label: Axis labels.
+        x_label: Label of the first axis.
+        y_label: Label of the second axis.
+        z_label: Label of the surface values.
         title: Figure title.
         path: If given, save the figure there (PNG) and close it.
         log_z: Colour the heatmaps on a log scale.

@@ -1,5 +1,8 @@
-"""Independent references used by the tests and benchmarks: NumPy per-step loops, and one hand-written JAX
-formulation (`straight_line_arclf_surface_cost`) that shares no code with the library."""
+"""Independent references used by the tests and benchmarks.
+
+NumPy per-step loops, and one hand-written JAX formulation (`straight_line_arclf_surface_cost`) that shares no
+code with the library.
+"""
 
 from ._numpy_ch2 import (
     care_double_integrator as care_double_integrator,

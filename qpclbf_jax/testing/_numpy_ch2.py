@@ -30,6 +30,23 @@ def numpy_baseline_loop(
     """Simulate QP-CLF (or QP-CLBF when `barrier_gain` is given) with RK4 and zero-order hold.
 
     Args:
+        theta_true: The plant's θ (2,).
+        b_true: The plant's control coefficient.
+        theta_nom: The controller's nominal θ.
+        b0: The controller's nominal control coefficient.
+        gamma: γ of the RES-CLF.
+        q: Diagonal of the CARE weight Q.
+        robust_gain: K_r of the robust term (0: plain QP-CLF).
+        slack_weight: l of the CLF slack.
+        u_max: Torque bound.
+        amplitude: Reference amplitude (y_d = a sin ωt).
+        omega: Reference frequency ω.
+        x0: Initial state.
+        t_final: Horizon.
+        dt: Control period (one RK4 step per period).
+        barrier_gain: β of the velocity ZCBF rows (None: no barrier).
+        v_min: Lower velocity bound of the barrier.
+        v_max: Upper velocity bound of the barrier.
         push: Optional `(magnitude, start, duration)` rectangular disturbance.
 
     Returns:
@@ -55,7 +72,8 @@ def numpy_baseline_loop(
 
     for k in range(n):
         t = k * dt
-        yd, yd1, yd2 = amplitude * math.sin(omega * t), amplitude * omega * math.cos(omega * t), -amplitude * omega**2 * math.sin(omega * t)
+        yd, yd1 = amplitude * math.sin(omega * t), amplitude * omega * math.cos(omega * t)
+        yd2 = -amplitude * omega**2 * math.sin(omega * t)
         xi = np.array([yd - x[0], yd1 - x[1]])
         V = xi @ P_gamma @ xi
         LFV = xi @ (P_gamma @ F + F.T @ P_gamma) @ xi
@@ -97,7 +115,7 @@ def numpy_baseline_loop(
 
 
 def _sigma_min(Z, mask):
-    H = sum((np.outer(z, z) for z, m in zip(Z, mask) if m), np.zeros((Z.shape[1], Z.shape[1])))
+    H = sum((np.outer(z, z) for z, m in zip(Z, mask, strict=True) if m), np.zeros((Z.shape[1], Z.shape[1])))
     return math.sqrt(max(np.linalg.eigvalsh(H)[0], 0.0))
 
 
@@ -132,7 +150,8 @@ def numpy_arclf_loop(
         return np.array([math.sin(x[0]), x[1] * abs(x[1])])
 
     def reference(t):
-        return amplitude * math.sin(omega * t), amplitude * omega * math.cos(omega * t), -amplitude * omega**2 * math.sin(omega * t)
+        s, c = math.sin(omega * t), math.cos(omega * t)
+        return amplitude * s, amplitude * omega * c, -amplitude * omega**2 * s
 
     def joint_rhs(t, x, theta, u):
         yd, yd1, _ = reference(t)

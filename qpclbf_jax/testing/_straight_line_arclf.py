@@ -37,10 +37,21 @@ def straight_line_arclf_surface_cost(
         gains: $(\gamma, K_r, \eta_a, \eta_b)$, shape (4,): differentiable.
         theta_factor: $1 + \Delta\theta$ per cell, shape (cells,): the plant's $\theta = $ factor $\cdot\,(1, -1)$.
         b_factor: $1 + \Delta b$ per cell (the plant's $b$), shape (cells,).
-        t_final, dt: Horizon and control period (1 RK4 step per period, from $x = 0$).
+        t_final: Horizon (from $x = 0$).
+        dt: Control period (one RK4 step per period).
         checkpoint: `jax.checkpoint` each step (reverse mode stores one carry per step).
+        q: Diagonal of $Q$ of the CARE behind the RES-CLF.
+        slack_weight: $l$ of (2.40).
+        u_max: Torque bound.
+        b0: Nominal control coefficient.
+        theta0: $\hat\theta(0)$.
+        capacity: History-stack slots.
+        threshold: Novelty threshold of the stack.
+        amplitude: Reference amplitude ($y_d = a \sin\omega t$).
+        omega: Reference frequency.
+        effort_weight: Weight of RMSu in the cost.
 
-    The remaining arguments are the E2.2 settings (`bench_arclf_surface.build`).
+    The defaults are the E2.2 settings of `benchmarks/bench_arclf_surface.py`.
     """
     gamma, robust_gain, eta_a, eta_b = gains[0], gains[1], gains[2], gains[3]
     care = care_double_integrator(*q)
@@ -117,14 +128,15 @@ def straight_line_arclf_surface_cost(
             g0, g1 = jnp.sin(a0), a1 * jnp.abs(a1)
             xi_PG = (ref0 - a0) * p01 + (ref1 - a1) * p11
             return (a1, theta_true0 * g0 + theta_true1 * g1 + b_factor * u,
-                    -eta_a * g0 * xi_PG - eta_b * (H00 * q0 + H01 * q1 - r0), -eta_a * g1 * xi_PG - eta_b * (H01 * q0 + H11 * q1 - r1))
+                    -eta_a * g0 * xi_PG - eta_b * (H00 * q0 + H01 * q1 - r0),
+                    -eta_a * g1 * xi_PG - eta_b * (H01 * q0 + H11 * q1 - r1))
 
         y = (x0, x1, th0, th1)
         k1 = rhs(t, *y)
-        k2 = rhs(t + dt / 2, *[a + dt / 2 * b for a, b in zip(y, k1)])
-        k3 = rhs(t + dt / 2, *[a + dt / 2 * b for a, b in zip(y, k2)])
-        k4 = rhs(t + dt, *[a + dt * b for a, b in zip(y, k3)])
-        y = [a + dt / 6 * (p + 2 * q_ + 2 * r + w) for a, p, q_, r, w in zip(y, k1, k2, k3, k4)]
+        k2 = rhs(t + dt / 2, *[a + dt / 2 * b for a, b in zip(y, k1, strict=True)])
+        k3 = rhs(t + dt / 2, *[a + dt / 2 * b for a, b in zip(y, k2, strict=True)])
+        k4 = rhs(t + dt, *[a + dt * b for a, b in zip(y, k3, strict=True)])
+        y = [a + dt / 6 * (p + 2 * q_ + 2 * r + w) for a, p, q_, r, w in zip(y, k1, k2, k3, k4, strict=True)]
         new = {"x": (y[0], y[1]), "theta": (y[2], y[3]), "z0": z0, "z1": z1, "f": f, "mask": mask, "last": last,
                "has_last": s["has_last"] | accepted, "pending_phi": (phi0, phi1), "pending_velocity": x1, "pending_u": u,
                "pending_valid": ~false, "sum_e2": s["sum_e2"] + e0 * e0, "sum_u2": s["sum_u2"] + u * u}
