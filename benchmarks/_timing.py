@@ -102,6 +102,14 @@ def run_on_one_core(script, *args, timeout=3600):
     return report
 
 
+def add_worker_arguments(parser):
+    """The internal `--one-core-worker OUT --worker-core N` options that `run_on_one_core` passes to a script."""
+    import argparse
+
+    parser.add_argument("--one-core-worker", metavar="OUT", help=argparse.SUPPRESS)
+    parser.add_argument("--worker-core", type=int, help=argparse.SUPPRESS)
+
+
 def pin_to_core(core):
     """Pin this process to `core` before JAX's CPU client starts (its thread pool is sized then); check one device."""
     import os

@@ -27,7 +27,7 @@ jax.config.update("jax_enable_x64", True)
 import equinox as eqx  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-from _timing import paired_ratio, pin_to_core, run_on_one_core, timed_side_by_side  # noqa: E402  (benchmarks/, the script's folder)
+from _timing import add_worker_arguments, paired_ratio, pin_to_core, run_on_one_core, timed_side_by_side  # noqa: E402  (benchmarks/, the script's folder)
 
 from qpclbf_jax import compiler_options  # noqa: E402
 from qpclbf_jax.certificates import rapid_exponential_clf  # noqa: E402
@@ -160,6 +160,9 @@ def one_core_worker(quick, out, core):
                                                   python_fns={"numpy_subset": numpy_subset},
                                                   bracket=("forward", "forward_xla_defaults"), rotate=True)
     speedups = [r["numpy_subset@forward"] * extrapolate / r["forward"] for r in rounds]
+    # Each value once (timed_side_by_side compiled its own executables; these calls compile once more).
+    cost, gradient = float(fns["forward"](gains, dth, db)), fns["reverse"](gains, dth, db)
+    straight_cost, straight_gradient = float(fns["straight_line_forward"](gains, dth, db)), fns["straight_line_reverse"](gains, dth, db)
     report = {
         "devices": len(jax.devices()), "affinity": sorted(os.sched_getaffinity(0)),
         "compile_s": compile_s["forward"], "run_s": run_s["forward"], "sim_steps_per_s": steps / run_s["forward"],
@@ -169,15 +172,14 @@ def one_core_worker(quick, out, core):
                          "speedup_vs_numpy_loop": statistics.median(r["numpy_subset@forward_xla_defaults"] * extrapolate
                                                                     / r["forward_xla_defaults"] for r in rounds),
                          "library_options_gain": paired_ratio(rounds, "forward_xla_defaults", "forward")},
-        "cost": float(fns["forward"](gains, dth, db)),
+        "cost": cost,
         "straight_line": {
             "forward_run_s": run_s["straight_line_forward"], "reverse_run_s": run_s["straight_line_reverse"],
             "library_forward_speed_ratio": paired_ratio(rounds, "straight_line_forward", "forward"),
             "library_reverse_speed_ratio": paired_ratio(rounds, "straight_line_reverse", "reverse"),
             "reverse_ratio_to_its_forward": paired_ratio(rounds, "straight_line_reverse", "straight_line_forward"),
-            "abs_cost_diff": abs(float(fns["straight_line_forward"](gains, dth, db)) - float(fns["forward"](gains, dth, db))),
-            "max_rel_gradient_diff": float(jnp.max(jnp.abs(fns["straight_line_reverse"](gains, dth, db) - fns["reverse"](gains, dth, db))
-                                                   / jnp.abs(fns["reverse"](gains, dth, db)))),
+            "abs_cost_diff": abs(straight_cost - cost),
+            "max_rel_gradient_diff": float(jnp.max(jnp.abs(straight_gradient - gradient) / jnp.abs(gradient))),
             "note": "qpclbf_jax.testing.straight_line_arclf_surface_cost: the same closed loop hand-written as scalar code per cell "
                     "(no library code); *_speed_ratio > 1 means the library is faster (paired per round)"},
         "reverse_mode_gradient": {"compile_s": compile_s["reverse"], "run_s": run_s["reverse"],
@@ -194,8 +196,7 @@ def main():
     parser = argparse.ArgumentParser()
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--out", default=str(Path(__file__).parent / "results" / "arclf_surface.json"))
-    parser.add_argument("--one-core-worker", metavar="OUT", help=argparse.SUPPRESS)  # internal: see one_core_worker
-    parser.add_argument("--worker-core", type=int, help=argparse.SUPPRESS)
+    add_worker_arguments(parser)
     args = parser.parse_args()
     if args.one_core_worker:
         return one_core_worker(args.quick, args.one_core_worker, args.worker_core)

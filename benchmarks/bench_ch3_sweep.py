@@ -24,8 +24,7 @@ import jax  # noqa: E402
 jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-
-from _timing import pin_to_core, run_on_one_core  # noqa: E402  (benchmarks/, the script's folder)
+from _timing import add_worker_arguments, pin_to_core, run_on_one_core  # noqa: E402  (benchmarks/, the script's folder)
 
 from qpclbf_jax.experiments import load_scenario  # noqa: E402
 from qpclbf_jax.experiments._build import build_controller, build_plant, build_reference  # noqa: E402
@@ -175,8 +174,7 @@ def main():
     parser.add_argument("--numpy-members", type=int, default=1)
     parser.add_argument("--quick", action="store_true", help="smoke run (2 x 2 members, 0.5 s, NumPy 0.2 s); overrides the sizes")
     parser.add_argument("--out", default=str(Path(__file__).parent / "results" / "ch3_sweep.json"))
-    parser.add_argument("--one-core-worker", metavar="OUT", help=argparse.SUPPRESS)  # internal: the per-core row
-    parser.add_argument("--worker-core", type=int, help=argparse.SUPPRESS)
+    add_worker_arguments(parser)
     args = parser.parse_args()
     if args.one_core_worker:
         pin_to_core(args.worker_core)  # before the first use of JAX (see _timing.run_on_one_core)

@@ -23,7 +23,7 @@ jax.config.update("jax_enable_x64", True)
 import equinox as eqx  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-from _timing import paired_ratio, pin_to_core, run_on_one_core, timed_side_by_side  # noqa: E402  (benchmarks/, the script's folder)
+from _timing import add_worker_arguments, paired_ratio, pin_to_core, run_on_one_core, timed_side_by_side  # noqa: E402  (benchmarks/, the script's folder)
 
 from qpclbf_jax import compiler_options  # noqa: E402
 from qpclbf_jax.certificates import rapid_exponential_clf  # noqa: E402
@@ -174,8 +174,7 @@ def main():
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--parts", default="worst,ratio,ratio_one_core,memory")
     parser.add_argument("--out", default=str(Path(__file__).parent / "results" / "tuning.json"))
-    parser.add_argument("--one-core-worker", metavar="OUT", help=argparse.SUPPRESS)  # internal: see ratio_one_core
-    parser.add_argument("--worker-core", type=int, help=argparse.SUPPRESS)
+    add_worker_arguments(parser)
     args = parser.parse_args()
     sizes = (5.0, 2) if args.quick else (30.0, 11)
     if args.one_core_worker:
