@@ -58,8 +58,9 @@ def main(argv=None) -> int:
             return 2
         failed = [e["name"] for e in report["experiments"] if e["status"] != "ok"]
         print(f"wrote {args.out}/report.md: {len(report['experiments'])} experiments, "
-              f"{sum(e['claims_held'] for e in report['experiments'])} claims held, "
-              f"{sum(e['claims_not_held'] for e in report['experiments'])} not held"
+              f"findings {report['totals']['claims_held']} held, {report['totals']['claims_not_held']} not held, "
+              f"{report['totals']['claims_not_tested']} not tested; sanity checks {report['totals']['construction_held']} held, "
+              f"{report['totals']['construction_failed']} failed"
               + (f"; FAILED: {', '.join(failed)}" if failed else ""))
         return 1 if failed else 0
     if args.command == "list":

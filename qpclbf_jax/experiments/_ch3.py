@@ -461,7 +461,8 @@ def _gain_claims(scenario, output, tag):
     v = next(v for v in scenario.variants if v["label"] == prop)
     bound = v["Kr_max"] * np.sqrt(1 + v["Kr_nu"])
     kmax = output["results"][prop]["Kr_max_reached"]
-    return [_claim(f"{tag}: K_r(t) <= Kr_max sqrt(1+nu) = {bound:.4f} (3.36)", kmax <= bound, f"max K_r = {kmax:.4f}")]
+    return [_claim(f"{tag}: K_r(t) <= Kr_max sqrt(1+nu) = {bound:.4f} (3.36)", kmax <= bound, f"max K_r = {kmax:.4f}",
+                   kind="construction")]
 
 
 @register_claims("ch3-c1-foot-leg")

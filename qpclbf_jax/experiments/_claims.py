@@ -1,7 +1,13 @@
 """Claims tables: the thesis's (and the spec's) statements evaluated as held / not held on our numbers.
 
 Each scenario may register a function `(scenario, output) -> list[claim]`; a claim is a dict with
-`claim` (the statement and its source), `held` (bool) and `detail` (the numbers behind the verdict).
+`claim` (the statement and its source), `held` (True / False, or None: *not tested*, the run cannot
+evaluate it), `detail` (the numbers behind the verdict) and `kind`:
+
+- ``"finding"``: could go either way on our numbers (the default);
+- ``"construction"``: guaranteed by construction (a clip, a hard QP row, a projection): a sanity check
+  that fails only on a bug, reported apart from the findings.
+
 Nothing here tunes a scenario: a claim that does not hold is reported as such.
 """
 
@@ -22,9 +28,32 @@ def register_claims(name: str):
     return wrap
 
 
-def _claim(text, held, detail):
-    """`held` is True/False, or None when the run cannot decide it (e.g. too few grid points)."""
-    return {"claim": text, "held": None if held is None else bool(held), "detail": detail}
+CLAIM_KINDS = ("finding", "construction")
+
+
+def _claim(text, held, detail, kind: str = "finding"):
+    """`held` is True/False, or None when the run cannot decide it (not tested: no event, too few grid points).
+
+    `kind` is ``"finding"`` or ``"construction"`` (a sanity check guaranteed by the implementation).
+    """
+    if kind not in CLAIM_KINDS:
+        raise ValueError(f"claim kind must be one of {CLAIM_KINDS}, got {kind!r}")
+    return {"claim": text, "held": None if held is None else bool(held), "detail": detail, "kind": kind}
+
+
+def claim_verdict(claim: dict) -> str:
+    """'held', 'NOT held' or 'not tested'."""
+    return {True: "held", False: "NOT held", None: "not tested"}[claim["held"]]
+
+
+def count_claims(claims: list[dict]) -> dict:
+    """Counts by verdict, findings and by-construction checks apart."""
+    out = {}
+    for kind in CLAIM_KINDS:
+        sub = [c for c in claims if c.get("kind", "finding") == kind]
+        out[kind] = {"held": sum(c["held"] is True for c in sub), "not_held": sum(c["held"] is False for c in sub),
+                     "not_tested": sum(c["held"] is None for c in sub)}
+    return out
 
 
 def _input_bound_claims(scenario, output):
@@ -33,7 +62,7 @@ def _input_bound_claims(scenario, output):
         res = output["results"][variant["label"]]
         peak = float(np.nanmax(res["peak_u"]))
         claims.append(_claim(f"'{variant['label']}': |u| <= u_max = {variant['u_max']} at every sample (the QP's control-bound rows)",
-                             peak <= variant["u_max"] * (1 + 1e-9), f"max peak |u| = {peak:.6g}"))
+                             peak <= variant["u_max"] * (1 + 1e-9), f"max peak |u| = {peak:.6g}", kind="construction"))
     return claims
 
 

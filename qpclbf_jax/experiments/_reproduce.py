@@ -27,7 +27,7 @@ CHAPTER_TITLES = {
     4: "Chapter 4 — passive-space control and safety: backstepping with TVRCLF / TVRZCBF (flexible joint)",
     5: "Chapter 5 — filtering-based concurrent learning and the exponential adaptive QP-CLBF",
 }
-_VERDICT = {True: "held", False: "**NOT held**", None: "n/a"}
+_VERDICT = {True: "held", False: "**NOT held**", None: "not tested"}
 
 
 def scenario_chapter(name: str) -> int:
@@ -90,8 +90,10 @@ def _experiment_section(name, scenario, output, error, seconds, folder: Path) ->
         lines.append("")
     claims = output.get("claims") or []
     if claims:
-        lines += ["**Claims, on our numbers:**", "", "| claim | verdict | detail |", "|---|---|---|"]
-        lines += [f"| {_md_escape(c['claim'])} | {_VERDICT[c['held']]} | {_md_escape(c['detail'])} |" for c in claims]
+        lines += ["**Claims, on our numbers** (kind: *finding* could go either way; *construction* is a sanity check "
+                  "the implementation guarantees):", "", "| claim | kind | verdict | detail |", "|---|---|---|---|"]
+        lines += [f"| {_md_escape(c['claim'])} | {c.get('kind', 'finding')} | {_VERDICT[c['held']]} | {_md_escape(c['detail'])} |"
+                  for c in claims]
         lines.append("")
     if scenario.proposals:
         lines += ["<details><summary>Values the thesis leaves unstated, as chosen in the scenario "
@@ -183,8 +185,11 @@ def reproduce(out_dir, *, chapter: int | None = None, quick: bool = False, jobs:
         claims = output.get("claims") or []
         index.append({"name": name, "chapter": scenario_chapter(name), "figure": scenario.figure, "title": scenario.title,
                       "status": "failed" if error else "ok", "seconds": seconds,
-                      "claims_held": sum(c["held"] is True for c in claims),
-                      "claims_not_held": sum(c["held"] is False for c in claims),
+                      "claims_held": sum(c["held"] is True for c in claims if c.get("kind", "finding") == "finding"),
+                      "claims_not_held": sum(c["held"] is False for c in claims if c.get("kind", "finding") == "finding"),
+                      "claims_not_tested": sum(c["held"] is None for c in claims),
+                      "construction_held": sum(c["held"] is True for c in claims if c.get("kind") == "construction"),
+                      "construction_failed": sum(c["held"] is False for c in claims if c.get("kind") == "construction"),
                       "figures": [f"{name}/{f}" for f in output.get("figures", [])]})
         sections.setdefault(scenario_chapter(name), []).extend(
             _experiment_section(name, scenario, output, error, seconds, folder))
@@ -197,16 +202,24 @@ def reproduce(out_dir, *, chapter: int | None = None, quick: bool = False, jobs:
     if quick:
         lines += ["> **Quick run**: every horizon is cut to ≤ 5 s and every sweep to ≤ 3 points per axis, so the claims "
                   "below are evaluated on reduced runs. Run `qpclbf reproduce` without `--quick` for the thesis comparison.", ""]
-    lines += ["| experiment | thesis | status | claims held | claims not held | time (s) |", "|---|---|---|---|---|---|"]
+    totals = {k: sum(row[k] for row in index) for k in ("claims_held", "claims_not_held", "claims_not_tested",
+                                                        "construction_held", "construction_failed")}
+    lines += [f"Findings: **{totals['claims_held']} held, {totals['claims_not_held']} NOT held**; "
+              f"{totals['claims_not_tested']} claim(s) not tested (the run cannot evaluate them); sanity checks guaranteed by "
+              f"construction: {totals['construction_held']} held, {totals['construction_failed']} failed.", ""]
+    lines += ["| experiment | thesis | status | findings held | findings NOT held | not tested | sanity checks | time (s) |",
+              "|---|---|---|---|---|---|---|---|"]
     for row in index:
         status = "ok" if row["status"] == "ok" else "**FAILED**"
+        sanity = f"{row['construction_held']}/{row['construction_held'] + row['construction_failed']}"
         lines.append(f"| [{row['name']}](#{_anchor(row['title'])}) | {row['figure']} | {status} | {row['claims_held']} | "
-                     f"{row['claims_not_held']} | {row['seconds']:.0f} |")
+                     f"{row['claims_not_held']} | {row['claims_not_tested']} | {sanity} | {row['seconds']:.0f} |")
     lines.append("")
     for ch in sorted(sections):
         lines += [f"## {CHAPTER_TITLES.get(ch, f'Chapter {ch}')}", "", *sections[ch]]
     (out_dir / "report.md").write_text("\n".join(lines) + "\n")
-    report = {"quick": quick, "chapter": chapter, "jobs": jobs, "seconds": total, "environment": env, "experiments": index}
+    report = {"quick": quick, "chapter": chapter, "jobs": jobs, "seconds": total, "environment": env, "totals": totals,
+              "experiments": index}
     (out_dir / "report.json").write_text(json.dumps(report, indent=1))
     progress(f"wrote {out_dir / 'report.md'} ({len(index)} experiments, {total / 60:.1f} min)")
     return report

@@ -238,9 +238,10 @@ def format_table(scenario, output) -> str:
         lines += ["", "claims (evaluated on our numbers):"]
         if output.get("quick"):
             lines.append("  (quick run: reduced horizon and grid, so these are NOT the thesis comparison)")
-        verdict = {True: "held", False: "NOT held", None: "n/a"}
+        verdict = {True: "held", False: "NOT held", None: "not tested"}
         for c in output["claims"]:
-            lines.append(f"  [{verdict[c['held']]}] {c['claim']} — {c['detail']}")
+            tag = " (sanity check)" if c.get("kind") == "construction" else ""
+            lines.append(f"  [{verdict[c['held']]}]{tag} {c['claim']} — {c['detail']}")
     return "\n".join(lines)
 
 
