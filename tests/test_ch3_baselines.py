@@ -4,8 +4,10 @@ The reference below rebuilds, in NumPy and from the spec's equations only, what 
 on the overhead crane ($q = [\theta, x]$, $n_a = 1$):
 
 - the CARE solution of (3.23) in closed form (spec Ch.2 §3: $p_{12} = \sqrt{q_1}$, $p_{22} = \sqrt{q_2 + 2\sqrt{q_1}}$,
-  $p_{11} = p_{12}p_{22}$), $V$, $L_FV$, $\psi_1 = 2E^TP\zeta$, $\psi_{0r} = L_FV + \alpha_QV + K_r\lvert\zeta^TPE\rvert$ (3.25)–(3.31);
-- the crane's regressor $Y = \dot\theta^2\sin\theta - \hat{\ddot\theta}\cos\theta$, $\vartheta = ml/(m+M)$, $b_0 = 1/(m+M)$ (3.70);
+  $p_{11} = p_{12}p_{22}$), $V$, $L_FV$, $\psi_1 = 2E^TP\zeta$,
+  $\psi_{0r} = L_FV + \alpha_QV + K_r\lvert\zeta^TPE\rvert$ (3.25)–(3.31);
+- the crane's regressor $Y = \dot\theta^2\sin\theta - \hat{\ddot\theta}\cos\theta$, $\vartheta = ml/(m+M)$,
+  $b_0 = 1/(m+M)$ (3.70);
 - the QP (3.41) for $n_a = 1$ by the exact piecewise-quadratic closed form of spec §4.6 (the minimiser of
   $J(v) = v^2 + l_{rclf}[\psi_{0r} + \psi_1v]_+^2 + l_{cont}([v - a]_+^2 + [b - v]_+^2)$ over the stationary points of its
   six activity patterns), then $u^* = (\ddot q_a^d - v_{opt} - v_{ad})/b_0$ and $u = \mathrm{clip}(u^*)$ (3.17), (3.3);
@@ -22,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from qpclbf_jax.controllers import AdaptiveQPRCLF, QPRCLF, error_state_clf
+from qpclbf_jax.controllers import QPRCLF, AdaptiveQPRCLF, error_state_clf
 from qpclbf_jax.estimators import KinematicKalmanFilter
 from qpclbf_jax.laws import ConcurrentLearning, HistoryStack
 from qpclbf_jax.plants import OverheadCrane
@@ -54,7 +56,8 @@ def _qp_341(psi0r, psi1, a, b):
     candidates = []
     for sr in (0, 1):
         for sh, sl in ((0, 0), (1, 0), (0, 1)):
-            v = (-sr * L_RCLF * psi0r * psi1 + sh * L_CONT * a + sl * L_CONT * b) / (1 + sr * L_RCLF * psi1**2 + (sh + sl) * L_CONT)
+            numerator = -sr * L_RCLF * psi0r * psi1 + sh * L_CONT * a + sl * L_CONT * b
+            v = numerator / (1 + sr * L_RCLF * psi1**2 + (sh + sl) * L_CONT)
             candidates.append(v)
     candidates += [a, b] + ([-psi0r / psi1] if psi1 != 0 else [])
     v = min(candidates, key=J)
@@ -196,7 +199,8 @@ def test_qp_rclf_true_lyapunov_decrease_where_not_relaxed():
     assert not bool(traj.diverged)
     P = _care_closed_form(1.0, 1.0)
     ts, us = np.asarray(traj.ts), np.asarray(traj.us[:, 0])
-    zeta = np.stack([np.asarray(traj.diagnostics.tracking_error[:, 0]), np.asarray(traj.diagnostics.tracking_error_rate[:, 0])], -1)
+    diag = traj.diagnostics
+    zeta = np.stack([np.asarray(diag.tracking_error[:, 0]), np.asarray(diag.tracking_error_rate[:, 0])], -1)
     V = np.einsum("ki,ij,kj->k", zeta, P, zeta)
     zeta_dot = np.stack([zeta[:, 1], -0.8 * np.sin(ts) - _cart_accelerations(plant, traj.xs, traj.us)], -1)
     Vdot = 2 * np.einsum("ki,ij,kj->k", zeta, P, zeta_dot)
@@ -211,7 +215,8 @@ def test_qp_rclf_true_lyapunov_decrease_where_not_relaxed():
 
 def test_adaptive_qp_rclf_estimate_converges_when_b0_is_exact():
     r"""With $B_0 = B$ (same $m + M$, different $ml$) the targets $T_i = \tilde{\ddot x}_i - B_0u_i = Y_i\vartheta$ carry no
-    $\Delta B\,u_i$ (spec §5), so $\hat\vartheta \to \vartheta^*$ once the stack has rank 1; with $\Delta B \ne 0$ it is biased."""
+    $\Delta B\,u_i$ (spec §5), so $\hat\vartheta \to \vartheta^*$ once the stack has rank 1; with $\Delta B \ne 0$ it is
+    biased."""
     plant = OverheadCrane()  # ϑ* = 2/12
     model = OverheadCrane(cart_mass=11.0, payload_mass=1.0, length=1.0)  # ϑ_nom = 1/12, same b0 = 1/12
     theta_star = float(plant.parameters()[0])

@@ -2,11 +2,13 @@ r"""E2.1 (QP-ARCLF on the nominal pendulum) checked by a property of the CL law,
 
 The CL law (2.41)–(2.42) with the stack held reads, since the targets are $\hat f_i = \theta^{*T}\Phi_i + O(\Delta t)$,
 
-$$\dot{\tilde\theta} = -\eta_b H\tilde\theta - \eta_a\Phi(x)\,\xi^TP_\gamma G + O(\Delta t),\qquad H = \sum_i\Phi_i\Phi_i^T = ZZ^T.$$
+$$\dot{\tilde\theta} = -\eta_b H\tilde\theta - \eta_a\Phi(x)\,\xi^TP_\gamma G + O(\Delta t),\qquad
+  H = \sum_i\Phi_i\Phi_i^T = ZZ^T.$$
 
 Once $\mathrm{rank}\,Z = r$ (Theorem 1's condition) and the tracking error is small, $\tilde\theta$ therefore decays at least at
 $\eta_b\lambda_{\min}(H) = \eta_b\sigma_{\min}(Z)^2$, and — because it aligns with the slowest eigenvector — at about that rate.
-The test measures $-\tfrac{d}{dt}\ln\lVert\tilde\theta\rVert$ along the library's closed loop and compares it with $\eta_b\lambda_{\min}(H(t))$
+The test measures $-\tfrac{d}{dt}\ln\lVert\tilde\theta\rVert$ along the library's closed loop and compares it with
+$\eta_b\lambda_{\min}(H(t))$
 computed here from the stored regressors. It replaces nothing: `test_e2_1_parameters_converge_and_rmse_matches_spec_prototype`
 (which pins the spec prototype's RMSE) is kept.
 """
@@ -26,7 +28,8 @@ ETA_A, ETA_B = 1.0, 1.0
 
 @pytest.fixture(scope="module")
 def run():
-    # E2.1 as stated (§2.4.1 A) and the scenario's proposals: γ = 2, u_max = 3, l = 100, η_a = η_b = 1, m = 5, K_r = 1.2, θ̂(0) = 0.
+    # E2.1 as stated (§2.4.1 A) and the scenario's proposals:
+    # γ = 2, u_max = 3, l = 100, η_a = η_b = 1, m = 5, K_r = 1.2, θ̂(0) = 0.
     ctrl = QPARCLF(reference=SinusoidReference(0.5, 1.0), model=InvertedPendulum(), clf=rapid_exponential_clf(jnp.eye(2), 2.0),
                    robust_gain=1.2, slack_weight=100.0, u_max=3.0, eta_a=ETA_A, eta_b=ETA_B, theta0=jnp.zeros(2))
     traj = simulate(InvertedPendulum(), ctrl, jnp.zeros(2), t_final=10.0, dt=1e-3, save_every=10)

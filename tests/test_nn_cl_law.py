@@ -2,10 +2,12 @@ r"""The NN-CL law (2.60)–(2.62) of `QPARCLBF` against the Lyapunov derivative 
 
 Composite Lyapunov function (2.64), for any fixed ideal weights $W^*$ (the identity below is calculus, so any $W^*$ works):
 
-$$V = \tfrac12\mathrm{tr}(\tilde W_1^T\eta_1^{-1}\tilde W_1) + \tfrac12\tilde W_2^T\eta_2^{-1}\tilde W_2 + \tfrac12\xi^TP_\gamma\xi,\qquad
+$$V = \tfrac12\mathrm{tr}(\tilde W_1^T\eta_1^{-1}\tilde W_1) + \tfrac12\tilde W_2^T\eta_2^{-1}\tilde W_2
+ + \tfrac12\xi^TP_\gamma\xi,\qquad
 \tilde W_i = \hat W_i - W_i^*,\ \eta_1 = \eta_{a1} = \eta_{b1},\ \eta_2 = \eta_{a2} = \eta_{b2}.$$
 
-Along the library's closed loop (true plant with $\theta \ne \theta^*$, $b \ne b_0$ and a disturbance), the change of $V$ over every
+Along the library's closed loop (true plant with $\theta \ne \theta^*$, $b \ne b_0$ and a disturbance), the change of $V$
+over every
 control interval is compared with the integral of the thesis's (2.65)–(2.66),
 $\dot V = \mathrm{tr}(\tilde W_1^T\eta_1^{-1}\dot{\hat W}_1) + \tilde W_2^T\eta_2^{-1}\dot{\hat W}_2 + \xi^TP_\gamma\dot\xi$,
 where $\dot{\hat W}_{1,2}$ are the laws (2.61)–(2.62) written here in NumPy from the spec (Ch.2 §5.3–5.4), and $\dot\xi$ is
