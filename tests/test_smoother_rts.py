@@ -83,10 +83,10 @@ def test_fixed_point_smoother_equals_rts(fixed_point, lag):
         np.testing.assert_allclose(filtered_lib[:, c], m_filt, rtol=1e-9, atol=1e-9)
         # The frozen copy is the RTS estimate at the fixed point: position, velocity, acceleration.
         scale = np.array([1.0, 1.0, max(1.0, np.abs(m_s[fixed_point][2]))])
-        np.testing.assert_allclose(smoothed_lib[c] / scale, m_s[fixed_point] / scale, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(smoothed_lib[c] / scale, m_s[fixed_point] / scale, rtol=0, atol=1e-11)  # measured 1.6e-14
         # Σ_{j|j+L} (relative to its own diagonal: the entries span 1e-6 .. 1e2).
         d = np.sqrt(np.diag(P_s[fixed_point]))
-        np.testing.assert_allclose(cov_lib[c] / np.outer(d, d), P_s[fixed_point] / np.outer(d, d), rtol=0, atol=1e-8)
+        np.testing.assert_allclose(cov_lib[c] / np.outer(d, d), P_s[fixed_point] / np.outer(d, d), rtol=0, atol=1e-10)  # 3.7e-14
         # Non-trivial: smoothing moved the acceleration away from the filtered value at j.
         assert abs(m_s[fixed_point][2] - m_filt[fixed_point][2]) > 1e-3
 
