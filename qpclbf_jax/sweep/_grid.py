@@ -1,6 +1,7 @@
-"""Grid sweeps: a whole surface of closed-loop runs as one `jax.vmap`ped call."""
+"""Grid sweeps: a whole surface of closed-loop runs as one `jax.vmap`ped call, or in batches with progress."""
 
 import itertools
+import math
 from collections.abc import Callable, Mapping
 
 import equinox as eqx
@@ -9,7 +10,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, PyTree
 
-from .._compile import filter_jit
+from .._compile import jit as jit_fn
+from ._chunks import check_memory, run_in_chunks
 
 
 class GridResult(eqx.Module):
@@ -37,21 +39,31 @@ def grid_sweep(
     *,
     batch_size: int | None = None,
     jit: bool = True,
+    progress: Callable[[int, int], None] | None = None,
 ) -> GridResult:
-    """Evaluate `fn(**point)` on the Cartesian product of `axes` as one vmapped call.
+    """Evaluate `fn(**point)` on the Cartesian product of `axes` as one vmapped call (or in vmapped batches).
+
+    Before anything is allocated the compiled program's memory is checked against the memory
+    available (see `qpclbf_jax.sweep._chunks`): a grid that would not fit raises a `ValueError`
+    naming the `batch_size` to use. The grid's points are generated per batch, so a large grid
+    never exists as a whole on the host or the device.
 
     Args:
         fn: Pure function of keyword scalars (one per axis) returning a PyTree of arrays.
         axes: Ordered mapping axis name → 1-D values.
-        batch_size: If given, `jax.lax.map` runs the flattened grid in vmapped batches of this
-            size (bounded memory for very large grids); otherwise the whole grid is one `vmap`.
-        jit: Compile the sweep (default). Set False when `fn` is already jitted inside.
+        batch_size: If given, the flattened grid runs in vmapped batches of this size, one call of
+            the same compiled program each (bounded memory for very large grids; the last batch is
+            padded); otherwise the whole grid is one `vmap`.
+        jit: Compile the sweep (default). Set False when `fn` is already jitted inside (no memory check then).
+        progress: Called as `progress(batches_done, num_batches)` on the host after each batch has finished
+            (e.g. `qpclbf_jax.experiments.Progress().chunks("surface")`).
 
     Returns:
         A `GridResult` whose outputs have leading shape `(len(axes[a0]), len(axes[a1]), ...)`.
 
     Raises:
-        ValueError: If an axis is empty or not one-dimensional.
+        ValueError: If an axis is empty or not one-dimensional, `batch_size < 1`, or the sweep would not
+            fit in memory (`InsufficientMemoryError`).
     """
     names = tuple(axes)
     values = []
@@ -60,18 +72,37 @@ def grid_sweep(
         if v.ndim != 1 or v.shape[0] == 0:
             raise ValueError(f"grid_sweep: axis {name!r} must be a non-empty 1-D array, got shape {v.shape}.")
         values.append(v)
-    mesh = jnp.meshgrid(*values, indexing="ij")
-    flat = {name: m.reshape(-1) for name, m in zip(names, mesh, strict=True)}
+    if batch_size is not None and (not isinstance(batch_size, (int, np.integer)) or isinstance(batch_size, bool)
+                                   or batch_size < 1):
+        raise ValueError(f"grid_sweep: `batch_size` must be an int >= 1 or None, got {batch_size!r}.")
     shape = tuple(int(v.shape[0]) for v in values)
-
-    def run(points):
+    if any(isinstance(v, jax.core.Tracer) for v in values):
+        # Called under an outer transformation (traced axes): one in-graph map, no host loop.
+        mesh = jnp.meshgrid(*values, indexing="ij")
+        flat = {name: m.reshape(-1) for name, m in zip(names, mesh, strict=True)}
         if batch_size is None:
-            return jax.vmap(lambda p: fn(**p))(points)
-        return jax.lax.map(lambda p: fn(**p), points, batch_size=batch_size)
+            out = jax.vmap(lambda p: fn(**p))(flat)
+        else:
+            out = jax.lax.map(lambda p: fn(**p), flat, batch_size=batch_size)
+        out = jax.tree_util.tree_map(lambda leaf: leaf.reshape(shape + leaf.shape[1:]), out)
+        return GridResult(axes=names, values=tuple(values), outputs=out)
 
+    num_points = math.prod(shape)
+    chunk = num_points if batch_size is None else min(int(batch_size), num_points)
+    host_values = [np.asarray(v) for v in values]
+    run = jax.vmap(lambda p: fn(**p))
     if jit:
-        run = filter_jit(run)
-    out = run(flat)
+        example = {name: jax.ShapeDtypeStruct((chunk,), v.dtype) for name, v in zip(names, host_values, strict=True)}
+        run = jit_fn(run).lower(example).compile()
+        num_chunks = -(-num_points // chunk)
+        check_memory(run, what=f"grid_sweep: {'x'.join(map(str, shape))} = {num_points} points", num_items=num_points,
+                     chunk=chunk, num_chunks=num_chunks, chunk_option="`batch_size` (`qpclbf run --batch`)")
+
+    def compute_chunk(indices):
+        index = np.unravel_index(indices, shape)
+        return run({name: v[i] for name, v, i in zip(names, host_values, index, strict=True)})
+
+    out = run_in_chunks(compute_chunk, num_points, chunk, progress)
     out = jax.tree_util.tree_map(lambda leaf: leaf.reshape(shape + leaf.shape[1:]), out)
     return GridResult(axes=names, values=tuple(values), outputs=out)
 

@@ -13,7 +13,7 @@ from jaxtyping import Array, Float, PRNGKeyArray, PyTree
 
 from .._misc import as_float
 from ..sim._signals import AbstractDisturbance
-from ._sharding import batch_mesh, sharded_map, single_device_runner
+from ._sharding import batch_mesh, chunked_run
 
 
 class MonteCarloResult(eqx.Module):
@@ -31,7 +31,8 @@ class MonteCarloResult(eqx.Module):
 
 
 def monte_carlo(member: Callable[[PRNGKeyArray], PyTree], key: PRNGKeyArray, num_members: int, *,
-                chunk_size: int | None = None, shard: bool = False, devices: Sequence | None = None) -> MonteCarloResult:
+                chunk_size: int | None = None, shard: bool = False, devices: Sequence | None = None,
+                progress: Callable[[int, int], None] | None = None) -> MonteCarloResult:
     """Run `member(key_i)` for `num_members` independent keys, in chunks, on one or all devices.
 
     The member function samples everything it needs from its key (uncertain parameters, initial
@@ -43,25 +44,27 @@ def monte_carlo(member: Callable[[PRNGKeyArray], PyTree], key: PRNGKeyArray, num
         member: Pure function of one PRNG key.
         key: The root key.
         num_members: Number of members (>= 1).
-        chunk_size: Members vmapped together (`jax.lax.map` batches bound the memory); default: all at once.
+        chunk_size: Members vmapped together (per device when sharded), one call of one compiled program per
+            chunk (bounded memory); default: all at once.
         shard: Split the members over `devices` with `sharded_map` (see its module for several hosts).
         devices: Devices to shard over (default: all of `jax.devices()`).
+        progress: Optional `progress(chunks_done, num_chunks)`, called on the host after each chunk
+            (e.g. `qpclbf_jax.experiments.Progress().chunks("Monte Carlo")`).
 
     Returns:
         A `MonteCarloResult`.
 
     Raises:
-        ValueError: For `num_members < 1` or `chunk_size < 1`.
+        ValueError: For `num_members < 1` or `chunk_size < 1`, or a run that would not fit in memory
+            (checked before it starts; the message names the `chunk_size` to use).
     """
     if not isinstance(num_members, int) or num_members < 1:
         raise ValueError(f"monte_carlo: `num_members` must be an int >= 1, got {num_members!r}.")
     if chunk_size is not None and (not isinstance(chunk_size, int) or chunk_size < 1):
         raise ValueError(f"monte_carlo: `chunk_size` must be an int >= 1 or None, got {chunk_size!r}.")
     keys = jax.random.split(key, num_members)
-    if shard:
-        outputs = sharded_map(member, keys, mesh=batch_mesh(devices), chunk_size=chunk_size)
-    else:
-        outputs = single_device_runner(member, chunk_size)(keys)
+    outputs = chunked_run(member, keys, chunk_size=chunk_size, mesh=batch_mesh(devices) if shard else None,
+                          progress=progress, what="monte_carlo")
     return MonteCarloResult(outputs=outputs, keys=keys, num_members=num_members)
 
 

@@ -37,6 +37,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from jaxtyping import PyTree
 
 from .._compile import jit
+from ._chunks import check_memory, run_in_chunks
 
 
 def batch_mesh(devices: Sequence | None = None, axis_name: str = "batch") -> Mesh:
@@ -78,32 +79,86 @@ def single_device_runner(fn, chunk_size):
     return jit(lambda inputs: chunked_map(fn, inputs, chunk_size))
 
 
+def _leading_size(inputs, where):
+    sizes = {leaf.shape[0] if leaf.ndim else None for leaf in jax.tree_util.tree_leaves(inputs)}
+    if len(sizes) != 1 or None in sizes:
+        raise ValueError(f"{where}: every leaf of `inputs` needs the same leading axis, got lengths {sizes}.")
+    return sizes.pop()
+
+
+def _copies_sharing_memory(devices) -> int:
+    # CPU devices of one process share its host's memory; accelerators have their own.
+    local = [d for d in devices if d.process_index == jax.process_index()]
+    return len(local) if local and local[0].platform == "cpu" else 1
+
+
+def chunked_run(fn: Callable[[PyTree], PyTree], inputs: PyTree, *, chunk_size: int | None = None,
+                mesh: Mesh | None = None, progress: Callable[[int, int], None] | None = None,
+                what: str = "batch") -> PyTree:
+    """`fn` over the leading axis of `inputs`: vmapped chunks, each one call of one compiled program (optionally sharded).
+
+    The memory of one chunk program plus every chunk's outputs is checked before anything runs
+    (`_chunks.check_memory`); `progress(done, total)` is called after each chunk (see `_chunks`).
+
+    Args:
+        fn: Function of one member's inputs to a PyTree of arrays.
+        inputs: PyTree of arrays with a common leading batch axis.
+        chunk_size: Members vmapped together per device and call; default: all at once.
+        mesh: Shard every chunk over this one-dimensional mesh (`chunk_size` members per device); default: unsharded.
+        progress: Optional `progress(done, total)` callable.
+        what: Names the work in the memory error.
+    """
+    size = _leading_size(inputs, what)
+    inputs = jax.tree_util.tree_map(jnp.asarray, inputs)
+    num_devices = 1 if mesh is None else mesh.size
+    if chunk_size is None:
+        chunk = -(-size // num_devices) * num_devices
+    else:
+        chunk = min(int(chunk_size), -(-size // num_devices)) * num_devices
+    if mesh is None:
+        sharding = None
+        program = jit(jax.vmap(fn))
+        copies = 1
+    else:
+        sharding = NamedSharding(mesh, PartitionSpec(mesh.axis_names[0]))
+        program = _sharded_runner(fn, mesh, None)
+        copies = _copies_sharing_memory(mesh.devices.ravel())
+    example = jax.tree_util.tree_map(lambda a: jax.ShapeDtypeStruct((chunk,) + a.shape[1:], a.dtype, sharding=sharding), inputs)
+    compiled = program.lower(example).compile()
+    num_chunks = -(-size // chunk)
+    option = "`chunk_size`" + (f" (per device, {num_devices} devices)" if mesh is not None else "")
+    check_memory(compiled, what=f"{what}: {size} members", num_items=size, chunk=chunk // num_devices,
+                 num_chunks=num_chunks, chunk_option=option, copies=copies)
+
+    def compute_chunk(indices):
+        part = jax.tree_util.tree_map(lambda a: a[indices], inputs)
+        if sharding is not None:
+            part = jax.device_put(part, sharding)
+        return compiled(part)
+
+    return run_in_chunks(compute_chunk, size, chunk, progress)
+
+
 def sharded_map(fn: Callable[[PyTree], PyTree], inputs: PyTree, *, mesh: Mesh | None = None,
-                chunk_size: int | None = None) -> PyTree:
+                chunk_size: int | None = None, progress: Callable[[int, int], None] | None = None) -> PyTree:
     """Map `fn` over the leading axis of `inputs`, split over the devices of `mesh`, in chunks on each device.
 
     Args:
         fn: Function of one member's inputs (a PyTree without the batch axis) to a PyTree of arrays.
         inputs: PyTree of arrays with a common leading batch axis.
         mesh: A one-dimensional mesh (default `batch_mesh()`: all devices).
-        chunk_size: Members vmapped together on a device (`jax.lax.map` batches); default: all of its shard.
+        chunk_size: Members vmapped together on a device per call; default: all of its shard.
+        progress: Optional `progress(chunks_done, num_chunks)`, called on the host after each chunk.
 
     Returns:
         `fn`'s outputs with the leading batch axis (length of `inputs`), sharded over the mesh.
 
     Raises:
-        ValueError: For inputs without a common leading axis, or a mesh that is not one-dimensional.
+        ValueError: For inputs without a common leading axis, a mesh that is not one-dimensional, or a
+            run that would not fit in memory (naming the `chunk_size` to use).
     """
     mesh = batch_mesh() if mesh is None else mesh
     if len(mesh.axis_names) != 1:
         raise ValueError(f"sharded_map: `mesh` must be one-dimensional, got axes {mesh.axis_names}.")
-    sizes = {leaf.shape[0] if leaf.ndim else None for leaf in jax.tree_util.tree_leaves(inputs)}
-    if len(sizes) != 1 or None in sizes:
-        raise ValueError(f"sharded_map: every leaf of `inputs` needs the same leading axis, got lengths {sizes}.")
-    (axis,) = mesh.axis_names
-    padded, size = _pad(inputs, mesh.size)
-    spec = PartitionSpec(axis)
-    padded = jax.device_put(padded, NamedSharding(mesh, spec))
-
-    out = _sharded_runner(fn, mesh, chunk_size)(padded)
-    return jax.tree_util.tree_map(lambda a: a[:size], out)
+    _leading_size(inputs, "sharded_map")
+    return chunked_run(fn, inputs, chunk_size=chunk_size, mesh=mesh, progress=progress, what="sharded_map")
