@@ -14,6 +14,9 @@ import sys
 import time
 from collections.abc import Callable
 
+# Streams with a bar drawn in place and not yet ended by a newline (shared by every `Progress` on that stream).
+_OPEN_BARS: set[int] = set()
+
 
 def _duration(seconds: float) -> str:
     if not math.isfinite(seconds):
@@ -54,24 +57,40 @@ class Progress:
         self.t0 = time.perf_counter()
 
     def __call__(self, message: str):
-        """Print `message` with the elapsed time."""
+        """Print `message` with the elapsed time (on a terminal, over an open bar, which the next update redraws)."""
         if self.enabled:
+            if id(self.stream) in _OPEN_BARS:
+                self.stream.write("\r\033[K")
+                _OPEN_BARS.discard(id(self.stream))
             print(f"[{time.perf_counter() - self.t0:7.1f} s] {message}", file=self.stream, flush=True)
 
-    def chunks(self, label: str, unit: str = "chunks") -> Callable[[int, int], None]:
-        """A `progress(done, total, extra="")` callable for work in chunks, timed from this call.
+    def end_bar(self):
+        """End a bar left open (work stopped before `done == total`) with a newline."""
+        if id(self.stream) in _OPEN_BARS:
+            self.stream.write("\n")
+            self.stream.flush()
+            _OPEN_BARS.discard(id(self.stream))
 
-        On a terminal the bar is redrawn in place and ended with a newline when `done == total`;
-        otherwise each call prints one line.
+    def chunks(self, label: str, unit: str = "chunks") -> Callable[[int, int], None]:
+        """A `progress(done, total, extra="")` callable for work in chunks.
+
+        Rates and ETAs are timed from its first call (`done = 0` once compiled, say) or, if that has
+        `done > 0`, from this method's call. On a terminal the bar is redrawn in place and ended with a
+        newline when `done == total`; otherwise each call prints one line.
         """
-        start = time.perf_counter()
+        start = [time.perf_counter(), False]
 
         def update(done: int, total: int, extra: str = ""):
+            if not start[1]:
+                start[1] = True
+                if done == 0:
+                    start[0] = time.perf_counter()
             if not self.enabled:
                 return
-            line = f"{label}: " + format_bar(done, total, time.perf_counter() - start, unit, extra=extra)
+            line = f"{label}: " + format_bar(done, total, time.perf_counter() - start[0], unit, extra=extra)
             if self.tty:
                 self.stream.write("\r\033[K" + line + ("\n" if done >= total else ""))
+                (_OPEN_BARS.discard if done >= total else _OPEN_BARS.add)(id(self.stream))
             else:
                 self.stream.write(f"[{time.perf_counter() - self.t0:7.1f} s] {line}\n")
             self.stream.flush()

@@ -18,6 +18,7 @@ import time
 import traceback
 from pathlib import Path
 
+from ._results import atomic_write_text, refuse_existing, result_run
 from ._run import Progress, _environment, run_scenario
 from ._schema import available_scenarios, load_scenario
 
@@ -106,24 +107,30 @@ def _experiment_section(name, scenario, output, error, seconds, folder: Path) ->
 class _Prefixed(Progress):
     """Progress messages of one experiment, tagged with its name (experiments may run in parallel)."""
 
-    def __init__(self, name, enabled):
-        super().__init__(enabled=enabled)
+    def __init__(self, name, enabled, tty=None):
+        super().__init__(enabled=enabled, tty=tty)
         self.name = name
 
     def __call__(self, message: str):
         """Print `message` tagged with the experiment's name."""
         super().__call__(f"{self.name}: {message}")
 
+    def chunks(self, label: str, unit: str = "chunks"):
+        """A chunk bar tagged with the experiment's name."""
+        return super().chunks(f"{self.name}: {label}", unit)
 
-def _run_one(name: str, folder: str, quick: bool, x64: bool, verbose: bool):
-    """Run one experiment; returns what the report needs (picklable), never raises."""
+
+def _run_one(name: str, folder: str, quick: bool, x64: bool, verbose: bool, force: bool = False, tty: bool | None = None,
+             command: str | None = None):
+    """Run one experiment; returns what the report needs (picklable), never raises (but for KeyboardInterrupt)."""
     import jax
 
     if x64:  # a spawned worker starts with JAX's defaults
         jax.config.update("jax_enable_x64", True)
     start = time.perf_counter()
     try:
-        output = run_scenario(load_scenario(name), folder, quick=quick, progress=_Prefixed(name, verbose))
+        output = run_scenario(load_scenario(name), folder, quick=quick, progress=_Prefixed(name, verbose, tty), force=force,
+                              command=command)
         keep = {k: output[k] for k in ("table", "claims", "figures", "quick") if k in output}
         return keep, None, time.perf_counter() - start
     except Exception:  # one failing experiment must not hide the others; it is reported, and the exit code says so
@@ -131,7 +138,7 @@ def _run_one(name: str, folder: str, quick: bool, x64: bool, verbose: bool):
 
 
 def reproduce(out_dir, *, chapter: int | None = None, quick: bool = False, jobs: int = 1,
-              progress: Progress | None = None) -> dict:
+              progress: Progress | None = None, force: bool = False, command: str | None = None) -> dict:
     """Run every registered experiment (of `chapter`, or all) and write `report.md` + `report.json`.
 
     Args:
@@ -140,13 +147,15 @@ def reproduce(out_dir, *, chapter: int | None = None, quick: bool = False, jobs:
         quick: Run the reduced versions (`quick_version`).
         jobs: Experiments run at once, each in its own process (most of a quick run is XLA compiling,
             which is single-threaded, so `jobs = os.cpu_count()` is nearly that many times faster).
-        progress: Progress reporter; a stderr one by default.
+        progress: Progress reporter; a stderr one by default (a bar over the experiments, and each one's messages).
+        force: Overwrite a report, and experiment results, already in `out_dir` (refused otherwise, before any run).
+        command: Command line recorded in the manifests (default: `sys.argv`).
 
     Returns:
         The index written to `report.json`: per experiment its chapter, status, seconds, claim counts.
 
     Raises:
-        ValueError: For an unknown chapter or `jobs < 1`.
+        ValueError: For an unknown chapter, `jobs < 1`, an unusable `out_dir`, or existing results without `force`.
     """
     import jax
 
@@ -155,27 +164,55 @@ def reproduce(out_dir, *, chapter: int | None = None, quick: bool = False, jobs:
         raise ValueError(f"reproduce: jobs must be an int >= 1, got {jobs!r}.")
     names = registered_experiments(chapter)
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    # Every existing result is refused before the first experiment starts, not one by one as each fails.
+    for name in names:
+        refuse_existing(out_dir / name, name, [f"{name}.json"], force)
+    with result_run(out_dir, "report", files=["report.md", "report.json"], force=force, command=command,
+                    info={"kind": "reproduce", "chapter": chapter, "quick": quick, "experiments": names}) as staging:
+        report = _run_all(names, out_dir, staging, chapter=chapter, quick=quick, jobs=jobs, progress=progress,
+                          force=force, command=command)
+    progress(f"wrote {out_dir / 'report.md'} ({len(report['experiments'])} experiments, {report['seconds'] / 60:.1f} min)")
+    return report
+
+
+def _run_all(names, out_dir: Path, staging: Path, *, chapter, quick, jobs, progress, force, command) -> dict:
+    import jax
+
     start = time.perf_counter()
     x64 = bool(jax.config.jax_enable_x64)
     results = {}
+    bar = progress.chunks("reproduce", unit="experiments") if hasattr(progress, "chunks") else (lambda *a: None)
+    bar(0, len(names))
     if jobs == 1:
         for i, name in enumerate(names, 1):
             progress(f"[{i}/{len(names)}] {name}")
-            results[name] = _run_one(name, str(out_dir / name), quick, x64, progress.enabled)
+            results[name] = _run_one(name, str(out_dir / name), quick, x64, progress.enabled, force, None, command)
             if results[name][1]:
                 progress(f"{name} FAILED:\n{results[name][1]}")
+            bar(i, len(names), f"  last: {name} {'FAILED' if results[name][1] else 'done'}")
     else:
-        # "spawn": a forked JAX process is not safe; each worker imports the package afresh.
+        # "spawn": a forked JAX process is not safe; each worker imports the package afresh. Workers print a
+        # line per chunk (tty=False): bars of several processes on one terminal line would garble each other.
         context = multiprocessing.get_context("spawn")
-        with concurrent.futures.ProcessPoolExecutor(max_workers=min(jobs, len(names)), mp_context=context) as pool:
-            futures = {pool.submit(_run_one, name, str(out_dir / name), quick, x64, progress.enabled): name for name in names}
+        pool = concurrent.futures.ProcessPoolExecutor(max_workers=min(jobs, len(names)), mp_context=context)
+        try:
+            futures = {pool.submit(_run_one, name, str(out_dir / name), quick, x64, progress.enabled, force, False, command): name
+                       for name in names}
             for done, future in enumerate(concurrent.futures.as_completed(futures), 1):
                 name = futures[future]
                 results[name] = future.result()
                 progress(f"[{done}/{len(names)}] {name} {'FAILED' if results[name][1] else 'done'} ({results[name][2]:.0f} s)")
                 if results[name][1]:
                     progress(f"{name} FAILED:\n{results[name][1]}")
+                bar(done, len(names))
+        except BaseException:
+            # Interrupted (or a worker died): stop what is queued and running, so the exit is prompt; each running
+            # experiment's own manifest entry says 'interrupted' when it got the SIGINT too, else 'running'.
+            for process in list(getattr(pool, "_processes", {}).values()):
+                process.terminate()
+            pool.shutdown(wait=False, cancel_futures=True)
+            raise
+        pool.shutdown()
     sections: dict[int, list[str]] = {}
     index = []
     for name in names:
@@ -217,11 +254,10 @@ def reproduce(out_dir, *, chapter: int | None = None, quick: bool = False, jobs:
     lines.append("")
     for ch in sorted(sections):
         lines += [f"## {CHAPTER_TITLES.get(ch, f'Chapter {ch}')}", "", *sections[ch]]
-    (out_dir / "report.md").write_text("\n".join(lines) + "\n")
+    atomic_write_text(staging / "report.md", "\n".join(lines) + "\n")
     report = {"quick": quick, "chapter": chapter, "jobs": jobs, "seconds": total, "environment": env, "totals": totals,
               "experiments": index}
-    (out_dir / "report.json").write_text(json.dumps(report, indent=1))
-    progress(f"wrote {out_dir / 'report.md'} ({len(index)} experiments, {total / 60:.1f} min)")
+    atomic_write_text(staging / "report.json", json.dumps(report, indent=1))
     return report
 
 

@@ -1,9 +1,9 @@
 """Run a scenario end to end: simulate, write JSON + PNG, print a table, evaluate claims."""
 
 import dataclasses
+import inspect
 import json
 import platform
-import sys
 import time
 from pathlib import Path
 
@@ -12,11 +12,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._compile import jit
+from .._progress import Progress
 from ..sim import simulate
 from ..sweep import grid_sweep, plot_surfaces
 from ._build import build_controller, build_disturbance, build_plant, build_reference, perturb_plant, simulate_kwargs
 from ._claims import evaluate_claims
 from ._registry import CONTROLLERS, RUNNERS, register_runner
+from ._results import atomic_write_text, result_run, scenario_hashes
 
 METRIC_LABELS = {
     "rmse": "RMSEx (rad)",
@@ -30,20 +32,6 @@ METRIC_LABELS = {
     "rmse_theta": "RMSE of θ̂ − θ_true",
     "rmse_eps": "RMSE of ε̂_e over stored points",
 }
-
-
-class Progress:
-    """Minimal progress reporting: stage messages with elapsed time (to stderr by default)."""
-
-    def __init__(self, enabled: bool = True, stream=None):
-        self.enabled = enabled
-        self.stream = stream or sys.stderr
-        self.t0 = time.perf_counter()
-
-    def __call__(self, message: str):
-        """Print `message` with the elapsed time."""
-        if self.enabled:
-            print(f"[{time.perf_counter() - self.t0:7.1f} s] {message}", file=self.stream, flush=True)
 
 
 def quick_version(scenario):
@@ -93,9 +81,14 @@ def _split_point(point):
     return plant_axes, controller_axes, disturbance_axes
 
 
+def _chunk_progress(progress, label):
+    chunks = getattr(progress, "chunks", None)
+    return chunks(label) if chunks is not None else None
+
+
 @register_runner("surface")
-def run_surface(scenario, out_dir: Path, progress: Progress):
-    """The surface runner: every variant over the sweep grid, one vmapped call per variant.
+def run_surface(scenario, out_dir: Path, progress: Progress, batch_size: int | None = None):
+    """The surface runner: every variant over the sweep grid, one vmapped call per variant (or `batch_size` cells per call).
 
     The grid's axes may be plant uncertainty, controller gains and disturbance parameters.
     """
@@ -121,10 +114,11 @@ def run_surface(scenario, out_dir: Path, progress: Progress):
             traj = simulate(plant, controller, x0, disturbance=disturbance, **kwargs)
             return _run_metrics(variant, traj, plant, controller)
 
+        calls = "one vmapped call" if batch_size is None else f"vmapped batches of {min(batch_size, num_cells)}"
         progress(f"variant {i + 1}/{len(scenario.variants)} '{variant['label']}': {num_cells} cells x {steps} steps "
-                 f"in one vmapped call (compiling, then running)...")
+                 f"in {calls} (compiling, then running)...")
         start = time.perf_counter()
-        grid = grid_sweep(cell, axes)
+        grid = grid_sweep(cell, axes, batch_size=batch_size, progress=_chunk_progress(progress, f"  '{variant['label']}'"))
         jax.block_until_ready(grid.outputs)
         elapsed = time.perf_counter() - start
         timings[variant["label"]] = {"seconds_including_compile": elapsed,
@@ -245,34 +239,52 @@ def format_table(scenario, output) -> str:
     return "\n".join(lines)
 
 
-def run_scenario(scenario, out_dir, *, quick: bool = False, progress: Progress | None = None) -> dict:
+def run_scenario(scenario, out_dir, *, quick: bool = False, progress: Progress | None = None, force: bool = False,
+                 batch_size: int | None = None, command: str | None = None) -> dict:
     """Run `scenario`, write `<name>.json` and PNGs into `out_dir`, and return the output dict.
+
+    The folder is checked before any compute; files are staged and moved into place when the run has
+    finished, and `out_dir/manifest.json` records the run (see `qpclbf_jax.experiments._results`).
 
     Args:
         scenario: A `Scenario` (see `load_scenario`).
         out_dir: Folder for the results (created).
         quick: Run `quick_version(scenario)` instead (≤ 5 s horizon, ≤ 3 points per axis).
         progress: Progress reporter; a stderr one by default.
+        force: Overwrite a result of the same name already in `out_dir` (refused otherwise).
+        batch_size: Cells per vmapped call for runners that sweep a grid (`qpclbf run --batch`); default: one call.
+        command: Command line recorded in the manifest (default: `sys.argv`).
+
+    Raises:
+        ValueError: For an unusable `out_dir`, an existing result without `force`, a `batch_size` the
+            runner does not take, or a run that would not fit in memory.
     """
     progress = progress or Progress()
     if quick:
         scenario = quick_version(scenario)
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
     runner = RUNNERS[scenario.runner]
-    output = runner(scenario, out_dir, progress)
-    output["claims"] = evaluate_claims(scenario, output)
-    output["quick"] = quick
-    document = {
-        "scenario": {"name": scenario.name, "title": scenario.title, "figure": scenario.figure,
-                     "description": scenario.description, "source": Path(scenario.source).name, "quick": quick,
-                     "simulation": scenario.simulation, "variants": scenario.variants, "plant": scenario.plant,
-                     "model": scenario.model, "reference": scenario.reference, "disturbances": scenario.disturbances,
-                     "proposals": scenario.proposals, "thesis": scenario.thesis},
-        "environment": _environment(),
-        **output,
-    }
-    document.pop("trajectories", None)
-    (out_dir / f"{scenario.name}.json").write_text(json.dumps(_jsonable(document), indent=1))
+    options = {}
+    if batch_size is not None:
+        if not isinstance(batch_size, int) or isinstance(batch_size, bool) or batch_size < 1:
+            raise ValueError(f"run: --batch (batch_size) must be an int >= 1, got {batch_size!r}.")
+        if "batch_size" not in inspect.signature(runner).parameters:
+            batched = sorted(n for n, r in RUNNERS.items() if "batch_size" in inspect.signature(r).parameters)
+            raise ValueError(f"run: --batch (batch_size) applies to the runners {batched}; scenario {scenario.name!r} "
+                             f"uses runner {scenario.runner!r}.")
+        options["batch_size"] = batch_size
+    block = {"name": scenario.name, "title": scenario.title, "figure": scenario.figure,
+             "description": scenario.description, "source": Path(scenario.source).name, "quick": quick,
+             "simulation": scenario.simulation, "variants": scenario.variants, "plant": scenario.plant,
+             "model": scenario.model, "reference": scenario.reference, "disturbances": scenario.disturbances,
+             "proposals": scenario.proposals, "thesis": scenario.thesis}
+    info = {"kind": "run", "scenario": scenario.name, "quick": quick, **scenario_hashes(_jsonable(block), scenario.source)}
+    with result_run(out_dir, scenario.name, files=[f"{scenario.name}.json"], force=force, command=command,
+                    info=info) as staging:
+        output = runner(scenario, staging, progress, **options)
+        output["claims"] = evaluate_claims(scenario, output)
+        output["quick"] = quick
+        document = {"scenario": block, "environment": _environment(), **output}
+        document.pop("trajectories", None)
+        atomic_write_text(staging / f"{scenario.name}.json", json.dumps(_jsonable(document), indent=1))
     output["table"] = format_table(scenario, output)
     return output

@@ -105,11 +105,14 @@ def run_in_chunks(compute_chunk: Callable[[np.ndarray], PyTree], num_items: int,
     """`compute_chunk(indices)` over `range(num_items)` in chunks of `chunk` indices, concatenated.
 
     The last chunk is padded with repeats of its last index (one program shape for all chunks) and its
-    padded rows are dropped. `progress(done, total)` is called on the host after each chunk has finished.
+    padded rows are dropped. `progress(done, total)` is called on the host once before the first chunk
+    (`done = 0`) and after each chunk has finished.
     """
     starts = range(0, num_items, chunk)
     total = len(starts)
     outputs, pending = [], None
+    if progress is not None:
+        progress(0, total)  # compiled, about to run
     for k, start in enumerate(starts):
         indices = np.minimum(np.arange(start, start + chunk), num_items - 1)
         out = compute_chunk(indices)  # dispatched asynchronously

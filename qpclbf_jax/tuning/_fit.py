@@ -14,6 +14,7 @@ import optax
 from jaxtyping import Array, Float, PyTree
 
 from .._compile import filter_jit
+from .._progress import Progress
 from ._gains import GainSpace, Positive
 
 
@@ -104,14 +105,6 @@ class TuningResult(eqx.Module):
                 "compile_seconds": self.compile_seconds, "history": self.history}
 
 
-def _progress_bar(i, total, cost, best, grad_norm, elapsed, stream):
-    width = 24
-    filled = int(width * (i + 1) / total)
-    bar = "#" * filled + "." * (width - filled)
-    stream.write(f"\r[{bar}] {i + 1}/{total}  J={cost:.5g}  best={best:.5g}  |∇|={grad_norm:.2e}  {elapsed:6.1f} s")
-    stream.flush()
-
-
 def tune(
     objective: Callable[[dict[str, Array]], Float[Array, ""]],
     initial_gains: Mapping[str, float],
@@ -142,7 +135,7 @@ def tune(
         patience: Steps without relative improvement `min_delta` before stopping.
         min_delta: Relative improvement that resets the patience counter.
         grad_tol: Stop when the gradient norm is at most this (0: never).
-        progress: Print a progress bar to `stream` (stderr by default).
+        progress: Print a progress bar to `stream` (stderr by default; a line per step when it is not a terminal).
         stream: Where the progress bar goes.
 
     Returns:
@@ -159,6 +152,8 @@ def tune(
         space = GainSpace({name: Positive(scale=max(abs(float(v)), 1e-3)) for name, v in initial_gains.items()})
     optimizer = optax.adam(0.1) if optimizer is None else optimizer
     stream = sys.stderr if stream is None else stream
+    reporter = Progress(stream=stream)
+    bar = reporter.chunks("tune", unit="steps") if progress else None
     init, step = make_tuner(objective, space, optimizer)
     state = init(initial_gains)
     history, best_cost, best_gains, since_best = [], math.inf, None, 0
@@ -179,16 +174,15 @@ def tune(
             best_cost, best_gains, since_best = cost, gains, 0
         else:
             since_best += 1
-        if progress:
-            _progress_bar(i, max_steps, cost, best_cost, grad_norm, elapsed, stream)
+        if bar is not None:
+            bar(i + 1, max_steps, f"  J={cost:.5g}  best={best_cost:.5g}  |∇|={grad_norm:.2e}")
         if grad_tol > 0 and grad_norm <= grad_tol:
             stop_reason = "gradient below tolerance"
             break
         if since_best >= patience:
             stop_reason = "patience"
             break
-    if progress:
-        stream.write("\n")
+    reporter.end_bar()  # stopped early: end the bar's line
     if best_gains is None:  # the very first cost was not finite
         best_gains, best_cost = history[0]["gains"], history[0]["cost"]
     return TuningResult(gains=best_gains, cost=best_cost, initial_cost=history[0]["cost"], history=history,

@@ -8,6 +8,7 @@ gradient tuning once per step (forward and reverse mode), with as many steps as 
 
 import dataclasses
 import json
+import math
 import time
 from pathlib import Path
 
@@ -104,18 +105,25 @@ def run_tuning(name: str, out_dir: str | Path, *, quick: bool = False, max_steps
         out_dir: Output folder (created).
         quick: Reduced horizon, batch and grid (smoke runs, CI).
         max_steps: Gradient steps; default: the number of grid points (equal simulation count).
-        learning_rate: Override of the preset's Adam step.
-        progress: Optional callable taking status messages.
+        learning_rate: Override of the preset's Adam step (finite, > 0); the value used is recorded in the JSON.
+        progress: Optional callable taking status messages (also turns the tuning progress bar on).
 
     Raises:
-        ValueError: For a scenario without a preset.
+        ValueError: For a scenario without a preset, `max_steps < 1` or an invalid `learning_rate`.
     """
     from ..experiments import load_scenario
 
     if name not in PRESETS:
         raise ValueError(f"qpclbf tune: no tuning preset for scenario {name!r}; presets exist for {available_presets()}.")
+    if learning_rate is not None and not (isinstance(learning_rate, (int, float)) and not isinstance(learning_rate, bool)
+                                          and math.isfinite(learning_rate) and learning_rate > 0):
+        raise ValueError(f"qpclbf tune: --lr (learning_rate) must be a finite number > 0, got {learning_rate!r}.")
+    if max_steps is not None and (not isinstance(max_steps, int) or isinstance(max_steps, bool) or max_steps < 1):
+        raise ValueError(f"qpclbf tune: --steps (max_steps) must be an int >= 1, got {max_steps!r}.")
     say = progress or (lambda message: None)
     preset = _effective(PRESETS[name], quick)
+    if learning_rate is not None:  # recorded with the preset in the JSON: the value used, not the default
+        preset = dataclasses.replace(preset, learning_rate=float(learning_rate))
     scenario = load_scenario(preset.scenario)
     cost = ClosedLoopCost(**preset.cost)
     cell = scenario_cell_cost(scenario, variant=preset.variant, cost=cost, t_final=preset.t_final, save_every=preset.save_every)
@@ -136,8 +144,8 @@ def run_tuning(name: str, out_dir: str | Path, *, quick: bool = False, max_steps
     say(f"gradient tuning: {steps} Adam steps x {members} plants = {steps * members} closed-loop runs (forward + reverse)")
     space = GainSpace({k: LogPositive() for k in preset.initial})
     start = time.perf_counter()
-    result = tune(objective, preset.initial, space=space, optimizer=optax.adam(learning_rate or preset.learning_rate),
-                  max_steps=steps, patience=steps)
+    result = tune(objective, preset.initial, space=space, optimizer=optax.adam(preset.learning_rate),
+                  max_steps=steps, patience=steps, progress=progress is not None)
     tune_seconds = time.perf_counter() - start
     say(f"  best tuned gains {result.gains}: J = {result.cost:.5g} ({tune_seconds:.1f} s incl. compile)")
     comparison = {
@@ -153,7 +161,8 @@ def run_tuning(name: str, out_dir: str | Path, *, quick: bool = False, max_steps
                                title=f"{scenario.title}: {preset.variant} (gradient vs best of {num_grid}-point grid)")
     map_png = _plot_grid_and_path(grid, result, out_dir / f"{base}_map.png", title=f"{scenario.name}: grid cost and tuning path")
     grid_json = {"axes": {k: v.tolist() for k, v in grid.axes.items()}, "costs": grid.costs.tolist()}
-    extra = {"scenario": scenario.name, "variant": preset.variant, "quick": quick, "preset": dataclasses.asdict(preset),
+    extra = {"scenario": scenario.name, "variant": preset.variant, "quick": quick, "learning_rate": preset.learning_rate,
+             "preset": dataclasses.asdict(preset),
              "comparison": comparison, "grid": grid_json,
              "figures": [history_png.name, map_png.name],
              "environment": {"jax": jax.__version__, "device": str(jax.devices()[0]), "x64": bool(jax.config.jax_enable_x64)}}
