@@ -202,14 +202,31 @@ def _e2_2(scenario, output):
     for metric, what in (("rmse_theta", "weight error"), ("rmse_eps", "ε̂_e error")):
         if metric in res[ours]:
             m = res[ours][metric]
-            corr = float(np.corrcoef(size.ravel(), m.ravel())[0, 1]) if m.size > 2 else float("nan")
+            corr = _correlation(size.ravel(), m.ravel())
             claims.append(_claim(f"(v) Fig. 2.6: the proposed {what} grows with the uncertainty (positive correlation with |Δθ|+|Δb|)",
-                                 corr > 0 if np.isfinite(corr) else None, f"correlation {corr:.2f}; range {m.min():.3g}–{m.max():.3g}"))
+                                 None if corr is None else corr > 0,
+                                 ("correlation undefined (fewer than 3 finite cells, or a constant |Δθ|+|Δb| or metric)"
+                                  if corr is None else f"correlation {corr:.2f}") + f"; range {m.min():.3g}–{m.max():.3g}"))
     if "rmse_theta" in res[ours]:
         m = res[ours]["rmse_theta"]
         claims.append(_claim("(v) ... but stays in a small ball (weight RMSE < 0.25‖θ*‖ ≈ 0.354 in every cell; 'small' is our reading)",
                              np.all(m < 0.25 * np.sqrt(2)), f"max {m.max():.3g}"))
     return claims
+
+
+def _correlation(x, y) -> float | None:
+    """Pearson correlation of `x` and `y` over the cells where both are finite; None where it is undefined.
+
+    Undefined: fewer than 3 such cells, or either constant there (`np.corrcoef` would warn and return NaN).
+    """
+    x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
+    finite = np.isfinite(x) & np.isfinite(y)
+    x, y = x[finite], y[finite]
+    if x.size < 3:
+        return None
+    dx, dy = x - x.mean(), y - y.mean()
+    norm = np.sqrt(np.sum(dx * dx) * np.sum(dy * dy))
+    return float(np.sum(dx * dy) / norm) if norm > 0 else None
 
 
 @register_claims("e2.3-arclbf-push")
