@@ -117,6 +117,9 @@ def main(argv=None) -> int:
     args.command_line = shlex.join(["qpclbf", *argv])  # recorded in the manifests
     try:
         return _dispatch(args)
+    except BrokenPipeError:  # `qpclbf list | head`: the reader left; not an error
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
     except KeyboardInterrupt:
         print("qpclbf: interrupted; the run is marked 'interrupted' in its folder's manifest.json", file=sys.stderr)
         return 130
