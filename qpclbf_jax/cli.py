@@ -113,7 +113,10 @@ def _is_out_of_memory(err: BaseException) -> bool:
 def main(argv=None) -> int:
     """Entry point of `qpclbf` (returns the exit status)."""
     argv = sys.argv[1:] if argv is None else list(argv)
-    args = _parser().parse_args(argv)
+    try:
+        args = _parser().parse_args(argv)
+    except SystemExit as exit_:  # --help (0) or a one-line usage error (2): a status, for callers of main()
+        return exit_.code if isinstance(exit_.code, int) else 2
     args.command_line = shlex.join(["qpclbf", *argv])  # recorded in the manifests
     try:
         return _dispatch(args)
