@@ -173,8 +173,10 @@ def result_run(out_dir, name: str, *, files=(), force: bool = False, command: st
     previous = read_manifest(out_dir).get("results", {}).get(name)
     entry = {"status": "running", "command": command if command is not None else shlex.join([Path(sys.argv[0]).name, *sys.argv[1:]]),
              "package_version": __version__, "started": _now(), "finished": None, "pid": os.getpid(), **(info or {})}
-    if previous is not None and previous.get("status") == "complete":
-        entry["previous"] = {k: previous.get(k) for k in ("status", "started", "finished", "command")}
+    if previous is not None:  # the last complete run, whose files stay in place until this one completes
+        last_complete = previous if previous.get("status") == "complete" else previous.get("previous")
+        if last_complete is not None:
+            entry["previous"] = {k: last_complete.get(k) for k in ("status", "started", "finished", "command")}
     with _locked_manifest(out_dir) as manifest:
         manifest["results"][name] = entry
     staging = out_dir / f".{name}.partial-{os.getpid()}"

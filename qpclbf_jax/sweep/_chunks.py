@@ -59,8 +59,26 @@ def _gib(n: float) -> str:
     return f"{n / 2**30:.3g} GiB"
 
 
+# XLA indexes a dimension with 32-bit integers in places (a 10^10-member batch fails a CHECK and aborts the
+# process): larger runs are refused with a sentence instead.
+MAX_ITEMS = 2**31 - 1
+# Chunks above this many items are first compiled at `PROBE_ITEMS` items and their memory extrapolated
+# linearly, so a chunk far too large is refused without compiling it at full size (which may itself abort).
+PROBE_THRESHOLD, PROBE_ITEMS = 2**20, 1024
+
+
+def _stats(compiled):
+    try:
+        stats = compiled.memory_analysis()
+    except Exception:  # noqa: BLE001  (a backend without the analysis: no check)
+        return None
+    if stats is None:
+        return None
+    return int(stats.argument_size_in_bytes), int(stats.temp_size_in_bytes), int(stats.output_size_in_bytes)
+
+
 def check_memory(compiled, *, what: str, num_items: int, chunk: int, num_chunks: int, chunk_option: str,
-                 copies: int = 1, available: int | None = None) -> None:
+                 copies: int = 1, available: int | None = None, scale: float = 1.0) -> None:
     """Refuse a run whose chunk program plus all outputs would not fit in memory (before it runs).
 
     Args:
@@ -70,34 +88,55 @@ def check_memory(compiled, *, what: str, num_items: int, chunk: int, num_chunks:
         chunk_option: How the user sets the chunk size (e.g. "`batch_size` (qpclbf run --batch)").
         copies: Programs resident at once on one memory (CPU devices of one host share its memory).
         available: Bytes available (default `available_memory_bytes()`).
+        scale: `compiled` is a probe of `chunk / scale` items: its sizes are scaled by this (linear in the batch).
 
     Raises:
         InsufficientMemoryError: Naming the estimate, the memory available and the chunk size to use.
     """
-    try:
-        stats = compiled.memory_analysis()
-    except Exception:  # noqa: BLE001  (a backend without the analysis: no check)
-        return
+    stats = _stats(compiled)
     available = available_memory_bytes() if available is None else available
     if stats is None or available is None:
         return
-    per_call = copies * (int(stats.argument_size_in_bytes) + int(stats.temp_size_in_bytes) + int(stats.output_size_in_bytes))
-    outputs = copies * int(stats.output_size_in_bytes) * num_chunks
+    arguments, temporaries, outputs_one = (copies * scale * x for x in stats)
+    per_call = arguments + temporaries + outputs_one
+    outputs = outputs_one * num_chunks
     # Several chunks are concatenated at the end: their outputs and the concatenation coexist.
     need = per_call + (2 * outputs if num_chunks > 1 else 0)
     if need <= 0.9 * available:
         return
-    per_item = max(per_call - copies * int(stats.output_size_in_bytes), 1) / chunk
-    out_per_item = outputs / max(num_items, 1)
-    budget = 0.5 * available - 2 * out_per_item * num_items
+    per_item = max(arguments + temporaries, 1) / chunk
+    all_outputs = 2 * outputs
+    budget = 0.5 * available - all_outputs
     if budget < per_item:
         raise InsufficientMemoryError(
             f"{what}: needs about {_gib(need)} but {_gib(available)} is available, and the outputs alone take "
-            f"{_gib(2 * out_per_item * num_items)}: reduce the number of points/members (no {chunk_option} fits).")
+            f"{_gib(all_outputs)}: reduce the number of points/members (no {chunk_option} fits).")
     suggestion = max(1, 2 ** int(math.log2(budget / per_item)))
     raise InsufficientMemoryError(
         f"{what}: needs about {_gib(need)} in chunks of {chunk}, but {_gib(available)} is available: "
         f"set {chunk_option} to {suggestion} or less.")
+
+
+def compile_checked(lower: Callable[[int], object], *, what: str, num_items: int, chunk: int, chunk_option: str,
+                    copies: int = 1, calls_per_chunk: int = 1):
+    """Compile the chunk program (`lower(n)` lowers it for `n` items per call) after checking that the run fits.
+
+    Raises:
+        InsufficientMemoryError: For more than `MAX_ITEMS` items, or a run that would not fit in memory.
+    """
+    if num_items > MAX_ITEMS:
+        raise InsufficientMemoryError(f"{what}: more than 2^31 - 1 = {MAX_ITEMS} points/members in one call are not "
+                                      "supported (XLA's 32-bit indexing): split the run into several.")
+    num_chunks = -(-num_items // chunk)
+    per_device = chunk // calls_per_chunk
+    if chunk > PROBE_THRESHOLD:
+        probe = PROBE_ITEMS * calls_per_chunk
+        check_memory(lower(probe).compile(), what=what, num_items=num_items, chunk=per_device, num_chunks=num_chunks,
+                     chunk_option=chunk_option, copies=copies, scale=chunk / probe)
+    compiled = lower(chunk).compile()
+    check_memory(compiled, what=what, num_items=num_items, chunk=per_device, num_chunks=num_chunks,
+                 chunk_option=chunk_option, copies=copies)
+    return compiled
 
 
 def run_in_chunks(compute_chunk: Callable[[np.ndarray], PyTree], num_items: int, chunk: int,

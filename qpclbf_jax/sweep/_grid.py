@@ -11,7 +11,7 @@ import numpy as np
 from jaxtyping import Array, Float, PyTree
 
 from .._compile import jit as jit_fn
-from ._chunks import check_memory, run_in_chunks
+from ._chunks import compile_checked, run_in_chunks
 
 
 class GridResult(eqx.Module):
@@ -92,11 +92,11 @@ def grid_sweep(
     host_values = [np.asarray(v) for v in values]
     run = jax.vmap(lambda p: fn(**p))
     if jit:
-        example = {name: jax.ShapeDtypeStruct((chunk,), v.dtype) for name, v in zip(names, host_values, strict=True)}
-        run = jit_fn(run).lower(example).compile()
-        num_chunks = -(-num_points // chunk)
-        check_memory(run, what=f"grid_sweep: {'x'.join(map(str, shape))} = {num_points} points", num_items=num_points,
-                     chunk=chunk, num_chunks=num_chunks, chunk_option="`batch_size` (`qpclbf run --batch`)")
+        program = jit_fn(run)
+        run = compile_checked(
+            lambda n: program.lower({name: jax.ShapeDtypeStruct((n,), v.dtype) for name, v in zip(names, host_values, strict=True)}),
+            what=f"grid_sweep: {'x'.join(map(str, shape))} = {num_points} points", num_items=num_points, chunk=chunk,
+            chunk_option="`batch_size` (`qpclbf run --batch`)")
 
     def compute_chunk(indices):
         index = np.unravel_index(indices, shape)

@@ -37,7 +37,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from jaxtyping import PyTree
 
 from .._compile import jit
-from ._chunks import check_memory, run_in_chunks
+from ._chunks import compile_checked, run_in_chunks
 
 
 def batch_mesh(devices: Sequence | None = None, axis_name: str = "batch") -> Mesh:
@@ -123,12 +123,12 @@ def chunked_run(fn: Callable[[PyTree], PyTree], inputs: PyTree, *, chunk_size: i
         sharding = NamedSharding(mesh, PartitionSpec(mesh.axis_names[0]))
         program = _sharded_runner(fn, mesh, None)
         copies = _copies_sharing_memory(mesh.devices.ravel())
-    example = jax.tree_util.tree_map(lambda a: jax.ShapeDtypeStruct((chunk,) + a.shape[1:], a.dtype, sharding=sharding), inputs)
-    compiled = program.lower(example).compile()
-    num_chunks = -(-size // chunk)
     option = "`chunk_size`" + (f" (per device, {num_devices} devices)" if mesh is not None else "")
-    check_memory(compiled, what=f"{what}: {size} members", num_items=size, chunk=chunk // num_devices,
-                 num_chunks=num_chunks, chunk_option=option, copies=copies)
+    compiled = compile_checked(
+        lambda n: program.lower(jax.tree_util.tree_map(
+            lambda a: jax.ShapeDtypeStruct((n,) + a.shape[1:], a.dtype, sharding=sharding), inputs)),
+        what=f"{what}: {size} members", num_items=size, chunk=chunk, chunk_option=option, copies=copies,
+        calls_per_chunk=num_devices)
 
     def compute_chunk(indices):
         part = jax.tree_util.tree_map(lambda a: a[indices], inputs)
