@@ -39,7 +39,7 @@ def test_quick_report_has_figure_table_claims_and_proposals(tmp_path, monkeypatc
         assert (tmp_path / figure).exists()
         if figure.endswith(".png"):
             assert f"]({figure})" in text
-    assert "| claim | verdict | detail |" in text
+    assert "| claim | kind | verdict | detail |" in text
     assert rows["e2.1-arclf-nominal"]["claims_held"] + rows["e2.1-arclf-nominal"]["claims_not_held"] > 0
     assert "Values the thesis leaves unstated" in text
     assert "Quick run" in text

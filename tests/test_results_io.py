@@ -207,3 +207,13 @@ def test_quiet_prints_nothing_and_progress_prints_a_line_per_batch(tmp_path):
     q = json.loads((tmp_path / "q" / "e2.2-baseline-surface.json").read_text())["results"]
     loud_json = json.loads((tmp_path / "l" / "e2.2-baseline-surface.json").read_text())["results"]
     assert q == loud_json
+
+
+def test_correlation_claim_is_not_tested_where_undefined_without_warnings():
+    # The E2.2 claim (v) used np.corrcoef, which warns (and gives NaN) on a constant |Δθ|+|Δb|; pytest turns warnings into errors.
+    from qpclbf_jax.experiments._claims import _correlation
+
+    assert _correlation(np.ones(9), np.arange(9.0)) is None
+    assert _correlation(np.arange(9.0), np.full(9, 2.0)) is None
+    assert _correlation([1.0, 2.0], [2.0, 1.0]) is None
+    np.testing.assert_allclose(_correlation([1.0, 2.0, 3.0, np.nan], [2.0, 4.0, 7.0, 1.0]), np.corrcoef([1, 2, 3], [2, 4, 7])[0, 1])

@@ -28,10 +28,15 @@ def test_list_and_errors(capsys):
 
 @pytest.mark.slow
 def test_quick_tune_writes_history_and_figures(tmp_path, capsys):
-    assert main(["tune", "e2.2-baseline-surface", "--quick", "--quiet", "--out", str(tmp_path)]) == 0
-    printed = capsys.readouterr().out
+    assert main(["tune", "e2.2-baseline-surface", "--quick", "--quiet", "--lr", "0.05", "--out", str(tmp_path)]) == 0
+    captured = capsys.readouterr()
+    printed = captured.out
+    assert captured.err == ""  # --quiet: no progress bar either
     assert "best of grid" in printed and "gradient-tuned" in printed
     data = json.loads((tmp_path / "e2.2-baseline-surface_tuning.json").read_text())
+    assert data["learning_rate"] == data["preset"]["learning_rate"] == 0.05  # the value used, not the preset's 0.2
+    manifest = json.loads((tmp_path / "manifest.json").read_text())["results"]["e2.2-baseline-surface_tuning"]
+    assert manifest["status"] == "complete" and "--lr 0.05" in manifest["command"]
     runs = data["comparison"]["closed_loop_runs"]
     assert runs["grid"] == runs["tuning"] == 16
     assert len(data["history"]) == 4 and all(h["gains"]["gamma"] > 0 for h in data["history"])
