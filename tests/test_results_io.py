@@ -217,3 +217,12 @@ def test_correlation_claim_is_not_tested_where_undefined_without_warnings():
     assert _correlation(np.arange(9.0), np.full(9, 2.0)) is None
     assert _correlation([1.0, 2.0], [2.0, 1.0]) is None
     np.testing.assert_allclose(_correlation([1.0, 2.0, 3.0, np.nan], [2.0, 4.0, 7.0, 1.0]), np.corrcoef([1, 2, 3], [2, 4, 7])[0, 1])
+
+
+def test_sweeps_under_an_outer_transformation_stay_in_graph():
+    # Under jit/grad there is no host loop (and no AOT compile of a closure over tracers): one in-graph map.
+    fn = lambda s: grid_sweep(lambda a, b: a * b * s, {"a": jnp.arange(3.0), "b": jnp.arange(2.0)}, batch_size=2).outputs
+    np.testing.assert_array_equal(jax.jit(fn)(2.0), 2.0 * np.outer(np.arange(3.0), np.arange(2.0)))
+    assert float(jax.grad(lambda s: fn(s).sum())(1.0)) == 3.0
+    mc = lambda s: monte_carlo(lambda k: s * jax.random.normal(k), jax.random.PRNGKey(0), 5, chunk_size=2).outputs.sum()
+    np.testing.assert_allclose(jax.grad(mc)(1.0), mc(1.0), rtol=1e-12)

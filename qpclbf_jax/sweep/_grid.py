@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, PyTree
 
-from .._compile import jit as jit_fn
+from .._compile import _trace_state_clean, jit as jit_fn
 from ._chunks import compile_checked, run_in_chunks
 
 
@@ -76,8 +76,8 @@ def grid_sweep(
                                    or batch_size < 1):
         raise ValueError(f"grid_sweep: `batch_size` must be an int >= 1 or None, got {batch_size!r}.")
     shape = tuple(int(v.shape[0]) for v in values)
-    if any(isinstance(v, jax.core.Tracer) for v in values):
-        # Called under an outer transformation (traced axes): one in-graph map, no host loop.
+    if not _trace_state_clean() or any(isinstance(v, jax.core.Tracer) for v in values):
+        # Called under an outer transformation (jit, grad, vmap): one in-graph map, no host loop, no memory check.
         mesh = jnp.meshgrid(*values, indexing="ij")
         flat = {name: m.reshape(-1) for name, m in zip(names, mesh, strict=True)}
         if batch_size is None:

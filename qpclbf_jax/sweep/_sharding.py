@@ -36,7 +36,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from jaxtyping import PyTree
 
-from .._compile import jit
+from .._compile import _trace_state_clean, jit
 from ._chunks import compile_checked, run_in_chunks
 
 
@@ -111,6 +111,13 @@ def chunked_run(fn: Callable[[PyTree], PyTree], inputs: PyTree, *, chunk_size: i
     size = _leading_size(inputs, what)
     inputs = jax.tree_util.tree_map(jnp.asarray, inputs)
     num_devices = 1 if mesh is None else mesh.size
+    if not _trace_state_clean():
+        # Under an outer transformation (jit, grad, vmap): one in-graph program, no host loop, no memory check.
+        if mesh is None:
+            return chunked_map(fn, inputs, chunk_size)
+        padded, _ = _pad(inputs, mesh.size)
+        out = _sharded_runner(fn, mesh, chunk_size)(padded)
+        return jax.tree_util.tree_map(lambda a: a[:size], out)
     if chunk_size is None:
         chunk = -(-size // num_devices) * num_devices
     else:
