@@ -45,7 +45,8 @@ def _legacy_result(folder, name):
 # (id, argv, setup, substrings the one line must contain)
 CASES = [
     ("run-out-is-file", ["run", "e2.2-baseline-surface", "--out", "afile"], _file("afile"), ["--out", "is a file", "folder"]),
-    ("run-out-not-creatable", ["run", "e2.2-baseline-surface", "--out", "/proc/qpclbf-no/such"], None, ["--out", "cannot create"]),
+    ("run-out-not-creatable", ["run", "e2.2-baseline-surface", "--out", "/proc/qpclbf-no/such"], None,
+     ["--out", "cannot create"]),
     ("run-out-not-writable", ["run", "e2.2-baseline-surface", "--out", "/proc"], None, ["--out", "not writable"]),
     ("run-out-under-a-file", ["run", "e2.2-baseline-surface", "--out", "afile/sub"], _file("afile"), ["--out", "cannot create"]),
     ("run-unknown-scenario", ["run", "no-such-scenario"], None, ["unknown scenario", "e2.2-baseline-surface"]),
@@ -78,7 +79,8 @@ CASES = [
     ("tune-out-is-file", ["tune", "e2.2-baseline-surface", "--out", "afile"], _file("afile"), ["--out", "is a file"]),
     ("tune-existing-result", ["tune", "e2.2-baseline-surface", "--out", "res"],
      _manifest_entry("res", "e2.2-baseline-surface_tuning"), ["already holds", "--force"]),
-    ("reproduce-unknown-chapter", ["reproduce", "--chapter", "9", "--out", "rep"], None, ["chapter must be one of", "[2, 3, 4, 5]", "9"]),
+    ("reproduce-unknown-chapter", ["reproduce", "--chapter", "9", "--out", "rep"], None,
+     ["chapter must be one of", "[2, 3, 4, 5]", "9"]),
     ("reproduce-chapter-text", ["reproduce", "--chapter", "two"], None, ["--chapter", "invalid int", "'two'"]),
     ("reproduce-jobs-zero", ["reproduce", "--jobs", "0"], None, ["--jobs", "int >= 1"]),
     ("reproduce-out-is-file", ["reproduce", "--out", "afile"], _file("afile"), ["--out", "is a file"]),

@@ -1,4 +1,4 @@
-"""Two processes on 127.0.0.1 under `jax.distributed` (CPU, gloo collectives): a sharded Monte Carlo gives the one-process summary."""
+"""Two processes on 127.0.0.1 under `jax.distributed` (CPU, gloo): a sharded Monte Carlo gives the one-process summary."""
 
 import json
 import os

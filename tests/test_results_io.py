@@ -202,7 +202,8 @@ def test_quiet_prints_nothing_and_progress_prints_a_line_per_batch(tmp_path):
     loud = subprocess.run(base + ["--out", str(tmp_path / "l")], env=env, capture_output=True, text=True, timeout=600)
     assert loud.returncode == 0, loud.stderr
     bars = [line for line in loud.stderr.splitlines() if "chunks" in line]
-    assert len(bars) == 2 * 4 and all("\r" not in line for line in bars)  # 9 cells in batches of 4: 3 batches (+ the 0/3 line) per variant
+    # 9 cells in batches of 4: 3 batches, plus the 0/3 line once compiled, per variant.
+    assert len(bars) == 2 * 4 and all("\r" not in line for line in bars)
     assert "RuntimeWarning" not in loud.stderr
     q = json.loads((tmp_path / "q" / "e2.2-baseline-surface.json").read_text())["results"]
     loud_json = json.loads((tmp_path / "l" / "e2.2-baseline-surface.json").read_text())["results"]
@@ -216,7 +217,8 @@ def test_correlation_claim_is_not_tested_where_undefined_without_warnings():
     assert _correlation(np.ones(9), np.arange(9.0)) is None
     assert _correlation(np.arange(9.0), np.full(9, 2.0)) is None
     assert _correlation([1.0, 2.0], [2.0, 1.0]) is None
-    np.testing.assert_allclose(_correlation([1.0, 2.0, 3.0, np.nan], [2.0, 4.0, 7.0, 1.0]), np.corrcoef([1, 2, 3], [2, 4, 7])[0, 1])
+    expected = np.corrcoef([1, 2, 3], [2, 4, 7])[0, 1]
+    np.testing.assert_allclose(_correlation([1.0, 2.0, 3.0, np.nan], [2.0, 4.0, 7.0, 1.0]), expected)
 
 
 def test_sweeps_under_an_outer_transformation_stay_in_graph():

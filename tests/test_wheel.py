@@ -28,8 +28,8 @@ def test_wheel_builds_ships_the_scenarios_once_and_runs_outside_the_clone(tmp_pa
 
     # Installed into its own folder, run from a folder outside the clone, with nothing of the clone on the path.
     site = tmp_path / "site"
-    installed = subprocess.run([sys.executable, "-m", "pip", "install", "--no-deps", "--quiet", "--target", str(site), str(wheel)],
-                               capture_output=True, text=True, timeout=600)
+    install = [sys.executable, "-m", "pip", "install", "--no-deps", "--quiet", "--target", str(site), str(wheel)]
+    installed = subprocess.run(install, capture_output=True, text=True, timeout=600)
     assert installed.returncode == 0, installed.stderr[-3000:]
     env = {**os.environ, "PYTHONPATH": str(site)}
     where = subprocess.run([sys.executable, "-c", "import qpclbf_jax; print(qpclbf_jax.__file__)"], cwd=tmp_path, env=env,

@@ -203,8 +203,8 @@ def _e2_2(scenario, output):
         if metric in res[ours]:
             m = res[ours][metric]
             corr = _correlation(size.ravel(), m.ravel())
-            claims.append(_claim(f"(v) Fig. 2.6: the proposed {what} grows with the uncertainty (positive correlation with |Δθ|+|Δb|)",
-                                 None if corr is None else corr > 0,
+            claims.append(_claim(f"(v) Fig. 2.6: the proposed {what} grows with the uncertainty "
+                                 "(positive correlation with |Δθ|+|Δb|)", None if corr is None else corr > 0,
                                  ("correlation undefined (fewer than 3 finite cells, or a constant |Δθ|+|Δb| or metric)"
                                   if corr is None else f"correlation {corr:.2f}") + f"; range {m.min():.3g}–{m.max():.3g}"))
     if "rmse_theta" in res[ours]:

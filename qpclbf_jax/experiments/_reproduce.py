@@ -157,8 +157,6 @@ def reproduce(out_dir, *, chapter: int | None = None, quick: bool = False, jobs:
     Raises:
         ValueError: For an unknown chapter, `jobs < 1`, an unusable `out_dir`, or existing results without `force`.
     """
-    import jax
-
     progress = progress or Progress()
     if not isinstance(jobs, int) or jobs < 1:
         raise ValueError(f"reproduce: jobs must be an int >= 1, got {jobs!r}.")

@@ -52,12 +52,14 @@ def prepare_out_dir(path, flag: str = "--out") -> Path:
     try:
         path.mkdir(parents=True, exist_ok=True)
     except OSError as err:
-        raise ValueError(f"{flag} {str(path)!r}: cannot create the folder ({err.strerror or err}): give a writable folder.") from None
+        reason = err.strerror or err
+        raise ValueError(f"{flag} {str(path)!r}: cannot create the folder ({reason}): give a writable folder.") from None
     try:
         with tempfile.NamedTemporaryFile(dir=path, prefix=".write-test-"):
             pass
     except OSError as err:
-        raise ValueError(f"{flag} {str(path)!r}: the folder is not writable ({err.strerror or err}): give a writable folder.") from None
+        reason = err.strerror or err
+        raise ValueError(f"{flag} {str(path)!r}: the folder is not writable ({reason}): give a writable folder.") from None
     return path
 
 
@@ -171,7 +173,9 @@ def result_run(out_dir, name: str, *, files=(), force: bool = False, command: st
     out_dir = prepare_out_dir(out_dir)
     refuse_existing(out_dir, name, files, force)
     previous = read_manifest(out_dir).get("results", {}).get(name)
-    entry = {"status": "running", "command": command if command is not None else shlex.join([Path(sys.argv[0]).name, *sys.argv[1:]]),
+    if command is None:
+        command = shlex.join([Path(sys.argv[0]).name, *sys.argv[1:]])
+    entry = {"status": "running", "command": command,
              "package_version": __version__, "started": _now(), "finished": None, "pid": os.getpid(), **(info or {})}
     if previous is not None:  # the last complete run, whose files stay in place until this one completes
         last_complete = previous if previous.get("status") == "complete" else previous.get("previous")

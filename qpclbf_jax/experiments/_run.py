@@ -199,11 +199,11 @@ def format_table(scenario, output) -> str:
         labels = [METRIC_LABELS.get(m, m) for m in metrics]
         widths = [max(26, len(lbl) + 2) for lbl in labels]
         name_w = max(28, max(len(v) for v in output["results"]) + 2)
-        header = f"{'variant':<{name_w}}" + "".join(f"{lbl:>{w}}" for lbl, w in zip(labels, widths))
+        header = f"{'variant':<{name_w}}" + "".join(f"{lbl:>{w}}" for lbl, w in zip(labels, widths, strict=True))
         lines += ["min / median / max over the grid:", header]
         for label, res in output["results"].items():
             row = f"{label:<{name_w}}"
-            for m, w in zip(metrics, widths):
+            for m, w in zip(metrics, widths, strict=True):
                 if m not in res:
                     row += f"{'—':>{w}}"
                     continue

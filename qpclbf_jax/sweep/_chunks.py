@@ -1,4 +1,4 @@
-"""Batches of closed-loop runs in chunks: one compiled program per chunk shape, a memory check before anything is allocated, progress per chunk.
+"""Batches of runs in chunks: one compiled program for every chunk, a memory check before allocating, progress per chunk.
 
 Why a Python loop over chunks (and not `jax.lax.map` with a `jax.debug.callback` for progress):
 every chunk is one call of the same compiled program (the last chunk is padded to the common size,
@@ -84,7 +84,9 @@ def check_memory(compiled, *, what: str, num_items: int, chunk: int, num_chunks:
     Args:
         compiled: The compiled chunk program (its `memory_analysis()` is read; no check when unavailable).
         what: Names the work in the message ("grid_sweep: 10000000000 points").
-        num_items: Items of the whole run; `chunk`: items per call; `num_chunks`: calls.
+        num_items: Items of the whole run.
+        chunk: Items per call (per device when sharded).
+        num_chunks: Calls.
         chunk_option: How the user sets the chunk size (e.g. "`batch_size` (qpclbf run --batch)").
         copies: Programs resident at once on one memory (CPU devices of one host share its memory).
         available: Bytes available (default `available_memory_bytes()`).

@@ -93,8 +93,9 @@ def grid_sweep(
     run = jax.vmap(lambda p: fn(**p))
     if jit:
         program = jit_fn(run)
+        dtypes = {name: v.dtype for name, v in zip(names, host_values, strict=True)}
         run = compile_checked(
-            lambda n: program.lower({name: jax.ShapeDtypeStruct((n,), v.dtype) for name, v in zip(names, host_values, strict=True)}),
+            lambda n: program.lower({name: jax.ShapeDtypeStruct((n,), dtype) for name, dtype in dtypes.items()}),
             what=f"grid_sweep: {'x'.join(map(str, shape))} = {num_points} points", num_items=num_points, chunk=chunk,
             chunk_option="`batch_size` (`qpclbf run --batch`)")
 
