@@ -1,6 +1,7 @@
 """Abstract plant interface."""
 
 import abc
+import math
 from typing import ClassVar
 
 import equinox as eqx
@@ -16,11 +17,18 @@ class AbstractPlant(eqx.Module):
 
     `d` is the generalised disturbance (a push, a sinusoid, noise) entering the plant; its
     dimension is `disturbance_dim`.
+
+    `lost_bound` and `lost_barrier_tolerance` are the plant's defaults for `simulate`'s `lost` flag:
+    a run is lost when its peak tracking error $\max_k\|e_k\|_\infty$ exceeds `lost_bound` (in the
+    tracked output's units) or its barrier is breached by more than `lost_barrier_tolerance` (in the
+    barrier's units); `inf` turns a test off.
     """
 
     state_dim: ClassVar[int]
     input_dim: ClassVar[int]
     disturbance_dim: ClassVar[int]
+    lost_bound: ClassVar[float] = math.inf
+    lost_barrier_tolerance: ClassVar[float] = math.inf
 
     @abc.abstractmethod
     def vector_field(

@@ -9,6 +9,7 @@ so the cart row reads $(m+M)\ddot x + ml\cos\theta\,\ddot\theta - ml\sin\theta\,
 $\ddot x = \vartheta(\dot\theta^2\sin\theta - \ddot\theta\cos\theta) + u/(m+M)$ with $\vartheta = ml/(m+M)$ (3.70).
 """
 
+import math
 from typing import ClassVar
 
 import equinox as eqx
@@ -17,6 +18,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
 from .._misc import as_float, as_inexact
+from .._validation import check_greater_than, scale_message
 from ._underactuated import AbstractUnderactuatedPlant
 
 _PARAMETERS = ("cart_mass", "payload_mass", "length")
@@ -39,6 +41,8 @@ class OverheadCrane(AbstractUnderactuatedPlant):
     state_dim: ClassVar[int] = 4
     input_dim: ClassVar[int] = 1
     disturbance_dim: ClassVar[int] = 2
+    # `lost`: the cart is more than 2 m off the reference (2.5x the Ch.3 reference amplitude 0.8 m).
+    lost_bound: ClassVar[float] = 2.0
 
     cart_mass: Float[Array, ""] = eqx.field(converter=as_float, default=10.0)
     payload_mass: Float[Array, ""] = eqx.field(converter=as_float, default=2.0)
@@ -73,6 +77,6 @@ class OverheadCrane(AbstractUnderactuatedPlant):
 
     def scaled(self, factor: Float[ArrayLike, ""]) -> "OverheadCrane":
         """Masses and length multiplied by `factor` (Condition 3's nominal model: `scaled(0.5)`, spec §7.2)."""
-        f = as_inexact(factor)
+        f = check_greater_than("OverheadCrane.scaled", "factor", as_inexact(factor), 0.0, scale_message)
         return eqx.tree_at(lambda p: tuple(getattr(p, n) for n in _PARAMETERS), self,
                            tuple(f * getattr(self, n) for n in _PARAMETERS))

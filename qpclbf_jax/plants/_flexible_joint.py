@@ -17,6 +17,7 @@ References:
     Spong, "Modeling and control of elastic joint robots", ASME J. Dyn. Syst. Meas. Control 109, 1987.
 """
 
+import math
 from typing import ClassVar
 
 import equinox as eqx
@@ -25,6 +26,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
 from .._misc import as_float, as_inexact
+from .._validation import check_greater_than, scale_message
 from ._underactuated import AbstractUnderactuatedPlant
 
 
@@ -43,6 +45,10 @@ class AbstractSeriesElasticChain(AbstractUnderactuatedPlant):
 
     num_passive: ClassVar[int]
     input_dim: ClassVar[int] = 1
+    # `lost`: the link angle is more than a quarter turn off the reference, or the |z_n| <= 2pi/5 barrier
+    # (Ch.4) is breached by more than 0.1 rad.
+    lost_bound: ClassVar[float] = math.pi / 2
+    lost_barrier_tolerance: ClassVar[float] = 0.1
 
     inertias: Float[Array, " n"] = eqx.field(converter=_vector)
     stiffness: Float[Array, " n1"] = eqx.field(converter=_vector)
@@ -89,7 +95,7 @@ class AbstractSeriesElasticChain(AbstractUnderactuatedPlant):
 
     def scaled(self, factor: Float[ArrayLike, ""]) -> "AbstractSeriesElasticChain":
         """Every parameter multiplied by `factor` (a nominal model true/1.4 is `scaled(1/1.4)`, spec §15 #4)."""
-        f = as_inexact(factor)
+        f = check_greater_than("AbstractSeriesElasticChain.scaled", "factor", as_inexact(factor), 0.0, scale_message)
         return eqx.tree_at(
             lambda p: (p.inertias, p.stiffness, p.gravity_torque),
             self,

@@ -12,6 +12,7 @@ $I_l$ is about the leg's CoM and $I_f$ about the ankle (spec §10 item 3). Groun
 adds $F_s = -k[y_r, y_l] - c_gJ\dot q$ with $J$ of (3.62); $c_g = 0$ is the literal model.
 """
 
+import math
 from typing import ClassVar
 
 import equinox as eqx
@@ -20,6 +21,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
 from .._misc import as_float, as_inexact
+from .._validation import check_greater_than, scale_message
 from ._underactuated import AbstractUnderactuatedPlant
 
 _PARAMETERS = ("m_f", "m_l", "l_cm", "delta", "k", "I_l", "I_f", "c_g")
@@ -47,6 +49,9 @@ class FootLeg(AbstractUnderactuatedPlant):
     state_dim: ClassVar[int] = 6
     input_dim: ClassVar[int] = 1
     disturbance_dim: ClassVar[int] = 3
+    # `lost`: the active (leg) angle is more than a quarter turn off the reference; the Ch.3 runners also
+    # count a fall (a negative spring force) as lost.
+    lost_bound: ClassVar[float] = math.pi / 2
 
     m_f: Float[Array, ""] = eqx.field(converter=as_float, default=2.0)
     m_l: Float[Array, ""] = eqx.field(converter=as_float, default=36.0)
@@ -117,7 +122,7 @@ class FootLeg(AbstractUnderactuatedPlant):
 
         The controller's nominal model under Condition 1 is `FootLeg().scaled(1 / 1.4)`.
         """
-        f = as_inexact(factor)
+        f = check_greater_than("FootLeg.scaled", "factor", as_inexact(factor), 0.0, scale_message)
         return eqx.tree_at(lambda p: tuple(getattr(p, n) for n in _PARAMETERS), self,
                            tuple(f * getattr(self, n) for n in _PARAMETERS))
 

@@ -29,6 +29,10 @@ class AbstractIsolatedPlant(AbstractPlant):
     order: ClassVar[int]
     input_dim: ClassVar[int] = 1
     disturbance_dim: ClassVar[int] = 1
+    # `lost`: the position is more than 2 off the reference (twice the Ch.5 reference amplitude 1), or a
+    # position barrier is breached by more than 0.1.
+    lost_bound: ClassVar[float] = 2.0
+    lost_barrier_tolerance: ClassVar[float] = 0.1
 
     @abc.abstractmethod
     def regressor(self, X: Float[Array, " n"]) -> Float[Array, " r"]:

@@ -1,11 +1,15 @@
 """The inverted pendulum (2.86) of the thesis's Chapter 2 experiments."""
 
+import math
+from typing import ClassVar
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
 from .._misc import as_float, as_inexact
+from .._validation import check_greater_than, uncertainty_message
 from ._base import AbstractSecondOrderPlant
 
 NOMINAL_THETA = (1.0, -1.0)
@@ -41,6 +45,10 @@ class InvertedPendulum(AbstractSecondOrderPlant):
 
     theta: Float[Array, " 2"] = eqx.field(converter=as_float, default=NOMINAL_THETA)
     b: Float[Array, ""] = eqx.field(converter=as_float, default=NOMINAL_B)
+    # `lost`: the angle is more than a quarter turn off the reference; or the velocity ZCBF (Ch.2) is
+    # breached by more than 0.1 rad/s (a tenth of E2.3/E2.4's |v| <= 1 rad/s band).
+    lost_bound: ClassVar[float] = math.pi / 2
+    lost_barrier_tolerance: ClassVar[float] = 0.1
 
     def __check_init__(self):
         if jnp.shape(self.theta) != (2,):
@@ -65,7 +73,13 @@ class InvertedPendulum(AbstractSecondOrderPlant):
         r"""Multiplicative uncertainty of E2.2: $\theta \to (1+\Delta\theta)\theta$, $b \to (1+\Delta b)b$.
 
         The same factor scales both components of $\theta$ (spec §8 #23: one scalar axis in Fig. 2.5).
+
+        Raises:
+            ValueError: For a concrete $\Delta \le -1$ (the sign of the plant would flip), with the sweep
+                axes' sentence; a traced one stops the run through `equinox.error_if`.
         """
-        factor_theta = (1.0 + as_inexact(delta_theta)).astype(self.theta.dtype)
-        factor_b = (1.0 + as_inexact(delta_b)).astype(self.b.dtype)
+        delta_theta = check_greater_than("InvertedPendulum.perturbed", "delta_theta", as_inexact(delta_theta), -1.0, uncertainty_message)
+        delta_b = check_greater_than("InvertedPendulum.perturbed", "delta_b", as_inexact(delta_b), -1.0, uncertainty_message)
+        factor_theta = (1.0 + delta_theta).astype(self.theta.dtype)
+        factor_b = (1.0 + delta_b).astype(self.b.dtype)
         return eqx.tree_at(lambda p: (p.theta, p.b), self, (factor_theta * self.theta, factor_b * self.b))

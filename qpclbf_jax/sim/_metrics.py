@@ -20,7 +20,12 @@ class Metrics(eqx.Module):
         barrier_violation_integral: $\sum_k \Delta t\,\max(0, -\min_i h_i(x_k))$.
         saturation_fraction: fraction of samples with $|u| \ge$ the controller's input limit.
         relaxed_fraction: fraction of samples whose QP needed its documented relaxation.
+        peak_tracking_error: $\max_k \|e_k\|_\infty$ over the window.
         diverged: the state became non-finite or exceeded the divergence bound (the run was frozen).
+            Every float metric of a diverged run is NaN (never 0, so sorting by a metric never ranks it best).
+        lost: the run did not do its job: it diverged, or its tracking error left the bound
+            (`peak_tracking_error > lost_bound`), or its barrier was breached by more than the tolerance
+            (`barrier_violation > lost_barrier_tolerance`); see `simulate`. A diverged run is always lost.
         num_samples: $N$.
     """
 
@@ -32,7 +37,9 @@ class Metrics(eqx.Module):
     barrier_violation_integral: Float[Array, ""]
     saturation_fraction: Float[Array, ""]
     relaxed_fraction: Float[Array, ""]
+    peak_tracking_error: Float[Array, ""]
     diverged: Bool[Array, ""]
+    lost: Bool[Array, ""]
     num_samples: Int[Array, ""]
 
 
@@ -48,13 +55,14 @@ class MetricsAccumulator(eqx.Module):
     count_saturated: Float[Array, ""]
     count_relaxed: Float[Array, ""]
     count: Float[Array, ""]
+    peak_error: Float[Array, ""]
 
     @classmethod
     def zeros(cls, num_outputs: int, num_inputs: int, dtype) -> "MetricsAccumulator":
         """All sums zero."""
         z = lambda n: jnp.zeros((n,), dtype=dtype)
         s = jnp.zeros((), dtype=dtype)
-        return cls(z(num_outputs), z(num_outputs), z(num_inputs), z(num_inputs), s, s, s, s, s)
+        return cls(z(num_outputs), z(num_outputs), z(num_inputs), z(num_inputs), s, s, s, s, s, s)
 
     def update(self, diag, u, in_window, relaxed) -> "MetricsAccumulator":
         """Add one sample (weight 0 outside the window)."""
@@ -76,23 +84,37 @@ class MetricsAccumulator(eqx.Module):
             count_saturated=self.count_saturated + w * saturated,
             count_relaxed=self.count_relaxed + w * relaxed,
             count=self.count + w,
+            # One max per sample: the `lost` test of `finalise`.
+            peak_error=jnp.maximum(self.peak_error, w * jnp.max(jnp.abs(e), initial=0.0)),
         )
 
-    def finalise(self, dt, diverged) -> Metrics:
-        """Turn sums into `Metrics`."""
+    def finalise(self, dt, diverged, lost_bound=jnp.inf, lost_barrier_tolerance=jnp.inf) -> Metrics:
+        """Turn sums into `Metrics`.
+
+        A diverged run (or one with no sample in the window) gets NaN metrics: its sums stop where the
+        state was frozen, and a NaN state (NaN `x0`, a NaN parameter) would otherwise read as 0.
+        """
         n = jnp.maximum(self.count, 1.0)
         # sqrt has an infinite derivative at 0; a zero error in the window then gives a 0 gradient.
         safe_sqrt = lambda s: jnp.where(s > 0, jnp.sqrt(jnp.where(s > 0, s, 1.0)), 0.0)
+        invalid = diverged | (self.count == 0)
+        # `where` keeps gradients finite: the NaN branch is a constant.
+        nan_if_invalid = lambda v: jnp.where(invalid, jnp.nan, v)
+        peak_error = nan_if_invalid(self.peak_error)
+        violation = nan_if_invalid(self.peak_violation)
+        lost = invalid | (self.peak_error > lost_bound) | (self.peak_violation > lost_barrier_tolerance)
         return Metrics(
-            rmse=safe_sqrt(self.sum_e2 / n),
-            rmse_rate=safe_sqrt(self.sum_edot2 / n),
-            rms_u=safe_sqrt(self.sum_u2 / n),
-            peak_u=self.peak_u,
-            barrier_violation=self.peak_violation,
-            barrier_violation_integral=self.sum_violation * dt,
-            saturation_fraction=self.count_saturated / n,
-            relaxed_fraction=self.count_relaxed / n,
+            rmse=nan_if_invalid(safe_sqrt(self.sum_e2 / n)),
+            rmse_rate=nan_if_invalid(safe_sqrt(self.sum_edot2 / n)),
+            rms_u=nan_if_invalid(safe_sqrt(self.sum_u2 / n)),
+            peak_u=nan_if_invalid(self.peak_u),
+            barrier_violation=violation,
+            barrier_violation_integral=nan_if_invalid(self.sum_violation * dt),
+            saturation_fraction=nan_if_invalid(self.count_saturated / n),
+            relaxed_fraction=nan_if_invalid(self.count_relaxed / n),
+            peak_tracking_error=peak_error,
             diverged=diverged,
+            lost=lost,
             num_samples=self.count.astype(jnp.int32),
         )
 

@@ -9,6 +9,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, PyTree
 
 from .._compile import filter_jit
+from .._validation import check_controller_gains, guard_traced_gains
 from ..controllers._base import AbstractController, Diagnostics
 from ..plants._base import AbstractPlant
 from ..qp import QPStatus
@@ -74,6 +75,30 @@ def _is_concrete(value) -> bool:
     return not isinstance(value, jax.core.Tracer)
 
 
+def _validate_window(metrics_window, t0, dt, num_steps):
+    """The window must hold at least one control sample t_k = t0 + k dt, k = 0..num_steps-1 (else every metric is empty)."""
+    try:
+        start, end = (float(w) for w in metrics_window)
+    except (TypeError, ValueError):
+        raise ValueError(f"simulate: `metrics_window` must be a pair (t_start, t_end) of numbers, got {metrics_window!r}.") from None
+    last = t0 + (num_steps - 1) * dt
+    allowed = f"a pair t_start <= t_end that holds at least one control sample of [t0, t0 + (N-1) dt] = [{t0:g}, {last:g}]"
+    if math.isnan(start) or math.isnan(end) or not start <= end:
+        raise ValueError(f"simulate: `metrics_window` must be {allowed}, got {metrics_window!r}.")
+    first = max(0, math.ceil((start - t0) / dt - 1e-9))
+    if first > num_steps - 1 or t0 + first * dt > end + 1e-12:
+        raise ValueError(f"simulate: `metrics_window` must be {allowed}, got {metrics_window!r}.")
+    return start, end
+
+
+def _positive_or_default(name, value, default):
+    value = default if value is None else value
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
+        raise ValueError(f"simulate: `{name}` must be a number > 0 (math.inf turns the test off) or None "
+                         f"(the plant's default, {default:g}), got {value!r}.")
+    return float(value)
+
+
 def _validate(plant, controller, x0, t_final, dt, substeps, save_every, divergence_bound):
     if not isinstance(plant, AbstractPlant):
         raise ValueError(f"simulate: `plant` must be an AbstractPlant, got {type(plant).__name__}.")
@@ -111,6 +136,8 @@ def simulate(
     save_every: int = 1,
     metrics_window: tuple[float, float] = (0.0, math.inf),
     divergence_bound: float = 1e6,
+    lost_bound: float | None = None,
+    lost_barrier_tolerance: float | None = None,
     t0: float = 0.0,
     checkpoint: bool | str = False,
     control: str = "zoh",
@@ -139,8 +166,14 @@ def simulate(
         solver: A diffrax solver, used through its `init`/`step` with a fixed step (default `qpclbf_jax.sim.RK4()`; `diffrax.Heun()`, `diffrax.Euler()`, `diffrax.Tsit5()`, ... work too).
         substeps: Solver steps per control period.
         save_every: Save one sample in this many (metrics still use every sample).
-        metrics_window: `(t_start, t_end)`: only samples with $t_{start} \le t_k \le t_{end}$ enter the metrics.
-        divergence_bound: If $\|x\|_\infty$ exceeds it (or $x$ is not finite) the run is frozen and flagged.
+        metrics_window: `(t_start, t_end)`: only samples with $t_{start} \le t_k \le t_{end}$ enter the metrics;
+            it must hold at least one sample.
+        divergence_bound: If $\|x\|_\infty$ exceeds it (or $x$ is not finite) the run is frozen and flagged
+            `diverged`; every float metric of a diverged run is NaN.
+        lost_bound: The run is flagged `lost` when $\max_k \|e_k\|_\infty$ over the window exceeds it
+            (tracking lost). None: the plant's `lost_bound` (e.g. $\pi/2$ rad for the pendulum); `math.inf` turns it off.
+        lost_barrier_tolerance: ... or when the barrier is breached by more than this (`barrier_violation`,
+            in the barrier's units). None: the plant's `lost_barrier_tolerance`. A diverged run is always lost.
         t0: Initial time.
         checkpoint: Rematerialisation for reverse mode. `False` (default): every step's
             intermediates are stored. `True` or `"block"`: `jax.checkpoint` each saved block, so
@@ -162,11 +195,25 @@ def simulate(
     Returns:
         A `Trajectory`.
 
+    `x0` is promoted to the plant's floating dtype (a float32 `x0` with a float64 plant, as with x64 on, runs
+    in float64; build a float32 plant for a float32 run).
+
     Raises:
         ValueError: For a wrong `x0` shape, non-positive `t_final`/`dt`, a horizon that is not a
-            whole number of periods, or a `save_every` that does not divide the number of steps.
+            whole number of periods, a `save_every` that does not divide the number of steps, a
+            metrics window without a sample, or a concrete controller gain outside its range (e.g.
+            `u_max <= 0`). A traced gain outside its range (under `jax.vmap`/`jit`) stops the run
+            through `equinox.error_if` with the same sentence.
     """
     num_steps = _validate(plant, controller, x0, t_final, dt, substeps, save_every, divergence_bound)
+    window = _validate_window(metrics_window, float(t0), float(dt), num_steps)
+    lost_bound = _positive_or_default("lost_bound", lost_bound, getattr(plant, "lost_bound", math.inf))
+    lost_barrier_tolerance = _positive_or_default("lost_barrier_tolerance", lost_barrier_tolerance,
+                                                  getattr(plant, "lost_barrier_tolerance", math.inf))
+    check_controller_gains(controller)
+    x0 = jnp.asarray(x0)
+    dtype = jnp.result_type(x0, *(leaf for leaf in jax.tree_util.tree_leaves(plant) if eqx.is_inexact_array(leaf)), float)
+    x0 = x0.astype(dtype)
     if checkpoint not in (False, True, "block", "step"):
         raise ValueError(f"simulate: `checkpoint` must be False, True, 'block' or 'step', got {checkpoint!r}.")
     if not isinstance(unroll, int) or unroll < 1:
@@ -176,17 +223,17 @@ def simulate(
     solver = RK4() if solver is None else solver
     disturbance = NoDisturbance(plant.disturbance_dim) if disturbance is None else disturbance
     return _simulate(
-        plant, controller, jnp.asarray(x0), disturbance, measurement_noise, solver,
-        num_steps, float(dt), substeps, save_every, tuple(float(w) for w in metrics_window),
-        float(divergence_bound), float(t0), {False: False, True: "block"}.get(checkpoint, checkpoint), control == "continuous", unroll,
+        plant, controller, x0, disturbance, measurement_noise, solver,
+        num_steps, float(dt), substeps, save_every, window,
+        float(divergence_bound), (lost_bound, lost_barrier_tolerance), float(t0), {False: False, True: "block"}.get(checkpoint, checkpoint), control == "continuous", unroll,
     )
 
 
 @filter_jit
 def _simulate(plant, controller, x0, disturbance, measurement_noise, solver, num_steps, dt, substeps,
-              save_every, metrics_window, divergence_bound, t0, checkpoint, continuous_control, unroll):
+              save_every, metrics_window, divergence_bound, lost_bounds, t0, checkpoint, continuous_control, unroll):
     dtype = jnp.result_type(x0, float)
-    x0 = x0.astype(dtype)
+    x0 = guard_traced_gains(controller, x0.astype(dtype))
     term = diffrax.ODETerm(_ClosedLoopField(plant, controller, disturbance, measurement_noise, continuous_control))
     t_start, t_end = metrics_window
     h = dt / substeps
@@ -244,5 +291,5 @@ def _simulate(plant, controller, x0, disturbance, measurement_noise, solver, num
     return Trajectory(
         ts=ts, xs=xs, us=us, diagnostics=diags, controller_states=conts, discrete_states=discs,
         final_x=x_final, final_controller_state=(cont_final, disc_final),
-        metrics=acc.finalise(dt, diverged), diverged=diverged,
+        metrics=acc.finalise(dt, diverged, *lost_bounds), diverged=diverged,
     )
