@@ -61,4 +61,5 @@ def simulate_kwargs(sim: dict) -> dict:
     return dict(t_final=sim["t_final"], dt=sim["dt"], solver=SOLVER_CLASSES[sim["solver"]](),
                 substeps=sim["substeps"], save_every=sim["save_every"], control=sim["control"], unroll=sim["unroll"],
                 checkpoint=False if sim["checkpoint"] == "none" else sim["checkpoint"],
-                metrics_window=tuple(sim["metrics_window"]), divergence_bound=sim["divergence_bound"])
+                metrics_window=tuple(sim["metrics_window"]), divergence_bound=sim["divergence_bound"],
+                lost_bound=sim.get("lost_bound"), lost_barrier_tolerance=sim.get("lost_barrier_tolerance"))

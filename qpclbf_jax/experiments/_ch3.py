@@ -166,6 +166,7 @@ def run_metrics(plant, model, traj, kind: str, fall_after: float = 0.5) -> dict:
     n = plant.num_dof
     xs, us, ts = traj.xs, traj.us, traj.ts
     out = {"RMSEt": m.rmse[0] + m.rmse_rate[0], "umax": m.peak_u[0], "RMSu": m.rms_u[0], "diverged": traj.diverged,
+           "lost": m.lost, "peak_tracking_error": m.peak_tracking_error,
            "peak_u": jnp.max(m.peak_u)}  # `peak_u`: every input, for the generic input-bound claim
     # The generic columns of `format_table` (first component), so the sweep's output prints like the others.
     out.update({f: jnp.ravel(getattr(m, f))[0] for f in ("rmse", "rmse_rate", "rms_u", "barrier_violation", "relaxed_fraction")})
@@ -180,6 +181,7 @@ def run_metrics(plant, model, traj, kind: str, fall_after: float = 0.5) -> dict:
                    Fsr_min_late=jnp.where(late[:, 0], F[:, 0], jnp.inf).min(),
                    Fsl_min_late=jnp.where(late[:, 0], F[:, 1], jnp.inf).min())
         out["fell"] = jnp.minimum(out["Fsr_min_late"], out["Fsl_min_late"]) < 0
+        out["lost"] = m.lost | out["fell"]  # a fall is the foot-leg's way of losing the task
     else:
         out["theta_max"] = jnp.abs(xs[:, 0]).max()
     return out

@@ -215,6 +215,8 @@ def table_metrics(traj, bound=SAFE_BOUND):
         "z3_max": z3_max,
         "violation": jnp.maximum(z3_max - bound, 0.0),
         "diverged": traj.diverged,
+        "lost": traj.metrics.lost,
+        "peak_tracking_error": traj.metrics.peak_tracking_error,
         "peak_u": traj.metrics.peak_u[0],
         "rmse_rate": traj.metrics.rmse_rate[0],
         "relaxed_fraction": traj.metrics.relaxed_fraction,

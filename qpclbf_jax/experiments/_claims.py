@@ -66,14 +66,44 @@ def _input_bound_claims(scenario, output):
     return claims
 
 
+def _count(res, name):
+    """(number flagged, number of runs) of a boolean per-run flag, or None when the result lacks it."""
+    if name not in res:
+        return None
+    flags = np.asarray(res[name], dtype=bool)
+    return int(flags.sum()), int(flags.size)
+
+
+def _lost_rule(scenario) -> str:
+    sim = scenario.simulation
+    parts = ["diverged"]
+    if np.isfinite(sim.get("lost_bound", np.inf)):
+        parts.append(f"peak |e| > {sim['lost_bound']:.4g}")
+    if np.isfinite(sim.get("lost_barrier_tolerance", np.inf)):
+        parts.append(f"barrier breached by > {sim['lost_barrier_tolerance']:.4g}")
+    if scenario.plant.get("type") == "foot_leg":
+        parts.append("fell")
+    return " or ".join(parts)
+
+
 def evaluate_claims(scenario, output) -> list[dict]:
-    """Generic bounds every scenario must satisfy, then the scenario's registered claims."""
+    """Generic bounds every scenario must satisfy, then the scenario's registered claims.
+
+    Per variant: "no run diverged" (numerically: non-finite or |x| > bound; its metrics are NaN) and
+    "no run lost" (diverged, tracking error beyond `lost_bound`, barrier breached by more than
+    `lost_barrier_tolerance`, or a fall), counted apart; a result without the `lost` flag reads "not tested".
+    """
     claims = _input_bound_claims(scenario, output)
     for variant in scenario.variants:
         res = output["results"][variant["label"]]
-        diverged = int(np.sum(res["diverged"]))
+        diverged = _count(res, "diverged")
         claims.append(_claim(f"'{variant['label']}': no run diverged numerically (non-finite or |x| > bound)",
-                             diverged == 0, f"{diverged} diverged run(s)"))
+                             None if diverged is None else diverged[0] == 0,
+                             "no divergence flag" if diverged is None else f"{diverged[0]} of {diverged[1]} run(s) diverged"))
+        lost = _count(res, "lost")
+        claims.append(_claim(f"'{variant['label']}': no run lost ({_lost_rule(scenario)})",
+                             None if lost is None else lost[0] == 0,
+                             "no lost flag" if lost is None else f"{lost[0]} of {lost[1]} run(s) lost"))
     if scenario.name in _REGISTRY:
         claims += _REGISTRY[scenario.name](scenario, output)
     return claims

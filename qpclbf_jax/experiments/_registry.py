@@ -122,7 +122,10 @@ def check_table(where: str, table, fields: dict[str, Field], extra_allowed: tupl
         fail(where, f"expected a table, got {type(table).__name__}")
     unknown = sorted(set(table) - set(fields) - set(extra_allowed))
     if unknown:
-        fail(f"{where}.{unknown[0]}", f"unknown field; expected one of {sorted(set(fields) | set(extra_allowed))}")
+        from .._validation import did_you_mean
+
+        allowed = sorted(set(fields) | set(extra_allowed))
+        fail(f"{where}.{unknown[0]}", f"unknown field{did_you_mean(unknown[0], allowed)}; expected one of {allowed}")
     out = {}
     for name, f in fields.items():
         if name in table:

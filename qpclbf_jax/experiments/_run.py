@@ -66,7 +66,7 @@ def _to_numpy(metrics: dict) -> dict:
     for name, value in metrics.items():
         value = np.asarray(value)
         # Single-output/single-input metrics are reported as scalars per cell.
-        if value.ndim >= 1 and value.shape[-1] == 1 and name not in ("diverged", "num_samples"):
+        if value.ndim >= 1 and value.shape[-1] == 1 and name not in ("diverged", "lost", "num_samples"):
             value = value[..., 0]
         out[name] = value
     return out
@@ -196,6 +196,12 @@ def _jsonable(value):
     return value
 
 
+def _flag_counts(res) -> str:
+    """'diverged / lost' run counts of one variant's result ('-' where the runner has no such flag)."""
+    count = lambda name: str(int(np.sum(np.asarray(res[name], dtype=bool)))) if name in res else "-"
+    return f"{count('diverged')} / {count('lost')}"
+
+
 def format_table(scenario, output) -> str:
     """A plain-text table of the results (what the CLI prints)."""
     lines = [f"{scenario.title} — {scenario.figure}".strip(" —"), ""]
@@ -205,8 +211,8 @@ def format_table(scenario, output) -> str:
         labels = [METRIC_LABELS.get(m, m) for m in metrics]
         widths = [max(26, len(lbl) + 2) for lbl in labels]
         name_w = max(28, max(len(v) for v in output["results"]) + 2)
-        header = f"{'variant':<{name_w}}" + "".join(f"{lbl:>{w}}" for lbl, w in zip(labels, widths))
-        lines += ["min / median / max over the grid:", header]
+        header = f"{'variant':<{name_w}}" + "".join(f"{lbl:>{w}}" for lbl, w in zip(labels, widths)) + f"{'diverged / lost':>18}"
+        lines += ["min / median / max over the grid (diverged runs, whose metrics are NaN, left out):", header]
         for label, res in output["results"].items():
             row = f"{label:<{name_w}}"
             for m, w in zip(metrics, widths):
@@ -215,6 +221,7 @@ def format_table(scenario, output) -> str:
                     continue
                 v = res[m]
                 row += f"{f'{np.nanmin(v):.3g} / {np.nanmedian(v):.3g} / {np.nanmax(v):.3g}':>{w}}"
+            row += f"{_flag_counts(res):>18}"
             lines.append(row)
         first = metrics[0]
         names = list(axes)
@@ -231,9 +238,10 @@ def format_table(scenario, output) -> str:
     else:
         names = ["rmse", "rmse_rate", "rms_u", "peak_u", "barrier_violation", "relaxed_fraction"]
         name_w = max(28, max(len(v) for v in output["results"]) + 2)
-        lines.append(f"{'variant':<{name_w}}" + "".join(f"{METRIC_LABELS.get(m, m):>26}" for m in names))
+        lines.append(f"{'variant':<{name_w}}" + "".join(f"{METRIC_LABELS.get(m, m):>26}" for m in names) + f"{'diverged / lost':>18}")
         for label, res in output["results"].items():
-            lines.append(f"{label:<{name_w}}" + "".join(f"{float(np.ravel(res[m])[0]):>26.4g}" for m in names))
+            lines.append(f"{label:<{name_w}}" + "".join(f"{float(np.ravel(res[m])[0]):>26.4g}" for m in names)
+                         + f"{_flag_counts(res):>18}")
     if output.get("claims"):
         lines += ["", "claims (evaluated on our numbers):"]
         if output.get("quick"):

@@ -10,7 +10,8 @@ A scenario file has these tables (unknown tables or fields are errors):
 - `[reference]`, `[simulation]`, `[[disturbance]]`;
 - `[sweep]`: `axes` (the plant type's uncertainty axes: value lists or `{start, stop, num}`) and
   the `metrics` to plot;
-- `[experiment]`: runner-specific settings (validated by the runner);
+- `[experiment]`: runner-specific settings, validated against the runner's table in `EXPERIMENT_FIELDS`
+  (unknown keys, types, ranges, required fields) before anything runs;
 - `[thesis]`: what the thesis reports, for the report; `[proposals]`: every value the thesis
   leaves unstated, `key = "one-line reason"`.
 
@@ -21,9 +22,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import math
+
 import numpy as np
 import tomllib
 
+from .._validation import did_you_mean, scale_message, uncertainty_message
 from ._registry import CONTROLLERS, PLANTS, REQUIRED, RUNNERS, Field, check_field, check_table, fail
 
 METRIC_NAMES = ("rmse", "rmse_rate", "rms_u", "peak_u", "barrier_violation", "barrier_violation_integral",
@@ -56,6 +60,38 @@ SIMULATION_FIELDS = {
     "checkpoint": Field("string", "none", choices=("none", "block", "step"),
                         doc="reverse-mode rematerialisation of simulate: 'step' the fastest gradient on CPU, 'block' the least memory"),
 }
+# `lost` bounds (a number > 0, `inf` turns the test off; absent: the plant's default, see `AbstractPlant`).
+LOST_FIELDS = {
+    "lost_bound": "peak tracking error max_k |e_k| over the metrics window above which a run counts as lost",
+    "lost_barrier_tolerance": "barrier breach (barrier_violation) above which a run counts as lost",
+}
+_NOISE_FIELDS = {
+    "measurement_noise": Field("bool", True, doc="white noise on [q, qdot] (spec §9 #14)"),
+    "noise_position_std": Field("number", 1e-4, nonnegative=True),
+    "noise_velocity_std": Field("number", 1e-3, nonnegative=True),
+    "noise_seed": Field("int", 0, nonnegative=True),
+}
+# Per-runner `[experiment]` tables. A runner missing here (registered by a user) keeps a free-form table.
+EXPERIMENT_FIELDS = {
+    "single": {},
+    "surface": {},
+    "ch3_table": {**_NOISE_FIELDS, "fall_after": Field("number", 0.5, nonnegative=True, doc="falls count after this time (s)")},
+    "ch3_sweep": {**_NOISE_FIELDS,
+                  "uncertainty": Field("vector", np.linspace(0.0, 1.0, 11).tolist(), greater_than=-1.0,
+                                       doc="model = plant scaled by 1/(1 + value)"),
+                  "push": Field("vector", np.linspace(0.0, 60.0, 10).tolist(), doc="push magnitudes (N·m)"),
+                  "push_duration": Field("number", 0.1, positive=True)},
+    "ch4_table": {},
+    "ch4_sweep": {"parameter_error": Field("vector", REQUIRED, nonnegative=True, doc="nominal = true/(1+value)"),
+                  "disturbance_scale": Field("vector", REQUIRED, nonnegative=True)},
+    "ch5_case": {"also_continuous": Field("bool", False, doc="rerun every variant with control = 'continuous'")},
+    "ch5_sweep": {"a0_scale": Field("vector", REQUIRED, positive=True, doc="multipliers of the true a"),
+                  "b0_scale": Field("vector", REQUIRED, positive=True, doc="multipliers of the true b"),
+                  "seeds": Field("int", REQUIRED, positive=True, doc="noise seeds per (a0, b0)"),
+                  "noise_std": Field("vector", REQUIRED, nonnegative=True, doc="per-state sensor noise std"),
+                  "tolerance": Field("number", REQUIRED, positive=True, doc="relative parameter error of convergence")},
+}
+_NONEMPTY_EXPERIMENT_LISTS = ("uncertainty", "push", "parameter_error", "disturbance_scale", "a0_scale", "b0_scale", "noise_std")
 DISTURBANCE_TYPES = {
     "push": {"magnitude": Field("vector", REQUIRED), "start": Field("number", 0.0, nonnegative=True),
              "duration": Field("number", 0.2, positive=True)},
@@ -82,8 +118,22 @@ def _typed(where: str, table, registry: dict, default_type: str | None = None, e
     return spec
 
 
-def _simulation(where, table, state_dim):
-    sim = check_table(where, table, SIMULATION_FIELDS)
+def _lost_value(where, value, default):
+    if value is None:
+        return float(default)
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or math.isnan(value) or not value > 0:
+        fail(where, f"expected a number > 0 (inf turns the test off; absent: the plant's default {default:g}), got {value!r}")
+    return float(value)
+
+
+def _simulation(where, table, state_dim, plant=None):
+    if not isinstance(table, dict):
+        fail(where, f"expected a table, got {type(table).__name__}")
+    lost = {name: table.get(name) for name in LOST_FIELDS}
+    sim = check_table(where, {k: v for k, v in table.items() if k not in LOST_FIELDS}, SIMULATION_FIELDS,
+                      extra_allowed=tuple(LOST_FIELDS))
+    for name in LOST_FIELDS:
+        sim[name] = _lost_value(f"{where}.{name}", lost[name], getattr(plant, name, math.inf))
     if len(sim["x0"]) != state_dim:
         fail(f"{where}.x0", f"expected a list of {state_dim} numbers (the plant's state), got {len(sim['x0'])}")
     steps = sim["t_final"] / sim["dt"]
@@ -92,8 +142,10 @@ def _simulation(where, table, state_dim):
     if round(steps) % sim["save_every"]:
         fail(f"{where}.save_every", f"expected a divisor of the {round(steps)} control steps, got {sim['save_every']}")
     window = sim["metrics_window"] or [0.0, sim["t_final"]]
-    if not window[0] < window[1]:
-        fail(f"{where}.metrics_window", f"expected [start, end] with start < end, got {window}")
+    last_sample = sim["t_final"] - sim["dt"]
+    if not (0.0 <= window[0] < window[1] <= sim["t_final"] and window[0] <= last_sample + 1e-9):
+        fail(f"{where}.metrics_window", f"expected [start, end] with 0 <= start < end <= t_final = {sim['t_final']:g} "
+             f"and start <= {last_sample:g} (the last control sample), got {window}")
     sim["metrics_window"] = window
     return sim
 
@@ -137,8 +189,8 @@ def _sweep(where, table, plant_type, variants, disturbances):
         if bounds.greater_than is not None:
             low = min(value) if isinstance(value, list) and value and all(isinstance(v, (int, float)) for v in value) else None
             if low is not None and low <= bounds.greater_than:
-                fail(f"{where}.axes.{name}", f"multiplicative uncertainty must lie in ({bounds.greater_than:g}, inf) "
-                     f"(the plant's sign must not flip), got min {low}")
+                message = scale_message if bounds.greater_than == 0.0 else uncertainty_message
+                fail(f"{where}.axes.{name}", message(bounds.greater_than, f"min {low}"))
         values = check_field(f"{where}.axes.{name}", value, bounds)
         if not values:
             fail(f"{where}.axes.{name}", "expected at least one value")
@@ -184,7 +236,7 @@ def parse_scenario(data: dict, source: str = "<dict>") -> Scenario:
         fail("<root>", "expected a table")
     unknown = sorted(set(data) - TOP_LEVEL)
     if unknown:
-        fail(unknown[0], f"unknown field; expected one of {sorted(TOP_LEVEL)}")
+        fail(unknown[0], f"unknown table{did_you_mean(unknown[0], TOP_LEVEL)}; expected one of {sorted(TOP_LEVEL)}")
     if "scenario" not in data:
         fail("scenario", "required table missing")
     head = check_table("scenario", data["scenario"], SCENARIO_FIELDS)
@@ -246,17 +298,75 @@ def parse_scenario(data: dict, source: str = "<dict>") -> Scenario:
     thesis = data.get("thesis", {})
     if not isinstance(thesis, dict):
         fail("thesis", "expected a table")
-    experiment = data.get("experiment", {})
-    if not isinstance(experiment, dict):
-        fail("experiment", "expected a table")
+    experiment = _experiment("experiment", data.get("experiment", {}), head["runner"])
+    true_plant = plant_type.build(plant)  # plain arrays, nothing compiled: its sizes and `lost` defaults
+    simulation = _simulation("simulation", data.get("simulation", {}), plant_type.state_dim, true_plant)
+    reference = _typed("reference", data.get("reference", {}), REFERENCE_TYPES, default_type="sinusoid")
+    _check_reference(reference, true_plant)
+    _check_disturbances(disturbances, true_plant, simulation)
+    if head["runner"] == "ch5_sweep" and len(experiment["noise_std"]) not in (1, plant_type.state_dim):
+        fail("experiment.noise_std", f"expected 1 or {plant_type.state_dim} entries (the plant's state), "
+             f"got {len(experiment['noise_std'])}")
     return Scenario(
         name=head["name"], title=head["title"] or head["name"], figure=head["figure"], runner=head["runner"],
-        description=head["description"], plant=plant, model=model, variants=variants,
-        reference=_typed("reference", data.get("reference", {}), REFERENCE_TYPES, default_type="sinusoid"),
-        simulation=_simulation("simulation", data.get("simulation", {}), plant_type.state_dim),
-        disturbances=disturbances, sweep=sweep, experiment=experiment, proposals=dict(proposals), thesis=thesis,
-        source=source,
+        description=head["description"], plant=plant, model=model, variants=variants, reference=reference,
+        simulation=simulation, disturbances=disturbances, sweep=sweep, experiment=experiment, proposals=dict(proposals),
+        thesis=thesis, source=source,
     )
+
+
+def _experiment(where, table, runner):
+    """The runner's `[experiment]` table (`EXPERIMENT_FIELDS`), defaults filled in."""
+    if not isinstance(table, dict):
+        fail(where, f"expected a table, got {type(table).__name__}")
+    if runner not in EXPERIMENT_FIELDS:
+        return dict(table)
+    fields = EXPERIMENT_FIELDS[runner]
+    if table and not fields:
+        key = sorted(table)[0]
+        fail(f"{where}.{key}", f"unknown field; runner {runner!r} takes no [experiment] settings (expected an empty table)")
+    spec = check_table(where, table, fields)
+    for name in _NONEMPTY_EXPERIMENT_LISTS:
+        if name in spec and not spec[name]:
+            fail(f"{where}.{name}", f"expected a non-empty list of numbers ({fields[name].doc or 'the axis values'})")
+    return spec
+
+
+def tracked_outputs(plant) -> int:
+    """Number of tracked outputs of a plant: one per input (Ch.2/5: the position; Ch.3/4: the active coordinates)."""
+    return int(plant.input_dim)
+
+
+def _check_reference(reference, plant):
+    """Every reference field has one entry per tracked output (or one, broadcast): none is silently dropped."""
+    p = tracked_outputs(plant)
+    for name, value in reference.items():
+        if name == "type":
+            continue
+        if len(value) not in {1, p}:
+            fail(f"reference.{name}", f"expected a list of {p} number(s) (one per tracked output of plant "
+                 f"{type(plant).__name__}), got {len(value)}")
+
+
+def _check_disturbances(disturbances, plant, sim):
+    """Disturbance sizes against the plant's disturbance channels, push times against the horizon."""
+    d = int(plant.disturbance_dim)
+    for i, spec in enumerate(disturbances):
+        where = f"disturbance[{i}]"
+        if spec["type"] == "push":
+            if len(spec["magnitude"]) != d:
+                fail(f"{where}.magnitude", f"expected a list of {d} number(s) (one per disturbance channel of plant "
+                     f"{type(plant).__name__}), got {len(spec['magnitude'])}")
+            if not spec["start"] < sim["t_final"]:
+                fail(f"{where}.start", f"expected a start time in [0, t_final = {sim['t_final']:g}) (the push must act "
+                     f"within the horizon), got {spec['start']}")
+        else:
+            for name, value in spec.items():
+                if name in ("type", "period", "seed") or not isinstance(value, list):
+                    continue
+                if len(value) not in {1, d}:
+                    fail(f"{where}.{name}", f"expected a list of 1 or {d} number(s) (the disturbance channels of plant "
+                         f"{type(plant).__name__}), got {len(value)}")
 
 
 SCENARIO_DIR = Path(__file__).parent / "scenarios"

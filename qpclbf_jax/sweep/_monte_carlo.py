@@ -85,10 +85,14 @@ PERCENTILES = (1.0, 5.0, 25.0, 50.0, 75.0, 95.0, 99.0)
 def summarise(outputs: Mapping[str, Array], percentiles: Sequence[float] = PERCENTILES) -> dict[str, dict[str, float]]:
     """Mean, standard deviation, extremes and percentiles of every scalar-per-member output (NumPy float64).
 
-    Non-finite members are left out of the statistics and counted in `non_finite`.
+    Non-finite members (e.g. the NaN metrics of a diverged run) are left out of the statistics and
+    counted in `non_finite`. A boolean output (`diverged`, `lost`, `fell`) also gets `count`, the number
+    of members flagged, next to its `mean` (the fraction flagged).
     """
     summary = {}
     for name, value in outputs.items():
+        flags = np.asarray(value)
+        is_flag = flags.dtype == np.bool_
         value = np.asarray(value, dtype=np.float64)
         if value.ndim != 1:
             value = value.reshape(value.shape[0], -1)
@@ -101,6 +105,8 @@ def summarise(outputs: Mapping[str, Array], percentiles: Sequence[float] = PERCE
                  "non_finite": int(value.size - finite.size)}
         for p in percentiles:
             stats[f"p{p:g}"] = float(np.percentile(finite, p)) if finite.size else math.nan
+        if is_flag:
+            stats["count"] = int(np.sum(value))
         summary[name] = stats
     return summary
 

@@ -105,9 +105,12 @@ class ClosedLoopCost(eqx.Module):
     def terms(self, traj: Trajectory, plant) -> dict[str, Float[Array, ""]]:
         """Every unweighted term of one run (`estimation` only when its weight is not zero)."""
         m = traj.metrics
+        # A diverged run's metrics are NaN (see `Metrics`); its cost is the `diverged` penalty alone, so one
+        # diverged member does not turn a batch objective (or its gradient) into NaN.
+        finite = lambda v: jnp.where(m.diverged, 0.0, v)
         out = {
-            "rmse": jnp.sum(m.rmse),
-            "rms_u": jnp.sum(m.rms_u),
+            "rmse": finite(jnp.sum(m.rmse)),
+            "rms_u": finite(jnp.sum(m.rms_u)),
             "peak_u": smooth_peak(traj.us, self.peak_order),
             "barrier": smooth_violation(traj.diagnostics.barrier, self.barrier_softness),
             "estimation": estimation_error(traj, plant) if self._uses_estimation() else jnp.zeros((), m.rmse.dtype),
