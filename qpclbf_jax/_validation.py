@@ -142,3 +142,30 @@ def guard_traced_gains(controller, value):
 def scale_message(lower: float, got) -> str:
     """The sentence for a parameter scale factor outside its range (`scaled()` and the `scale` sweep axis)."""
     return f"a parameter scale factor must lie in ({lower:g}, inf) (the plant's sign must not flip), got {got}"
+
+
+def check_controller_sizes(owner: str, *, reference=None, outputs: int | None = None, clf=None, clf_size: int | None = None,
+                           theta0=None, theta_size: int | None = None, clf_why: str = "", theta_why: str = ""):
+    """Constructor-time size checks of a controller against its model (a ValueError naming the field and the size).
+
+    Args:
+        owner: The controller's class name.
+        reference: Its reference; must have `outputs` components.
+        outputs: Number of tracked outputs.
+        clf: Its CLF (anything with a square `P`); must be `clf_size` × `clf_size`.
+        clf_size: Size of the error state the CLF is defined on.
+        theta0: The initial parameter estimate; must have shape `(theta_size,)`.
+        theta_size: Number of unknown parameters of the model.
+        clf_why, theta_why: Where the sizes come from (for the message).
+    """
+    if reference is not None and outputs is not None:
+        check_reference_size(owner, reference, outputs)
+    if clf is not None and clf_size is not None and hasattr(clf, "P"):
+        check_square(owner, "clf.P", clf.P, clf_size, clf_why or f"the CLF of the {clf_size}-dimensional error state")
+    if theta0 is not None and theta_size is not None:
+        check_shape(owner, "theta0", theta0, (theta_size,), theta_why or f"one entry per parameter of the model, r = {theta_size}")
+
+
+def regressor_size(model, state_dim: int) -> int:
+    """Length of `model.regressor(x)` (from shapes only)."""
+    return int(jax.eval_shape(model.regressor, jnp.zeros((state_dim,))).shape[0])

@@ -38,6 +38,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from .._misc import as_float
+from .._validation import check_controller_sizes
 from ..estimators import KinematicKalmanFilter
 from ..estimators._kalman import KalmanState
 from ..laws import HistoryStack
@@ -287,6 +288,7 @@ class BacksteppingTVRQP(AbstractController):
         owner = "BacksteppingTVRQP"
         if not isinstance(self.model, StrictFeedbackModel):
             raise ValueError(f"{owner}.model must be a StrictFeedbackModel, got {type(self.model).__name__}.")
+        check_controller_sizes(owner, reference=self.reference, outputs=1)
         n = self.model.num_dof
         for name, shape in (("gains", (2 * n - 1,)), ("widths", (2 * n,)), ("gain_rates", (2 * n,)), ("gain_leakage", (2 * n,))):
             if jnp.shape(getattr(self, name)) != shape:

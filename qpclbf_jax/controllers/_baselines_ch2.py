@@ -4,6 +4,7 @@ import equinox as eqx
 import jax.numpy as jnp
 
 from .._misc import as_float
+from .._validation import check_controller_sizes
 from ..certificates import RESCLF
 from ..plants._base import AbstractSecondOrderPlant
 from ..sim._signals import AbstractReference
@@ -56,6 +57,8 @@ class QPCLF(AbstractController):
                 raise ValueError(f"{type(self).__name__}.b0 must be nonzero (Assumption 1), got 0.")
         except TypeError:
             pass
+        check_controller_sizes(type(self).__name__, reference=self.reference, outputs=1, clf=self.clf, clf_size=2,
+                               clf_why="the RES-CLF of the error state [e, e_dot]")
 
     def init(self, t0, x0):
         """No internal state."""
@@ -108,6 +111,8 @@ class QPCLBF(AbstractController):
                 raise ValueError(f"{name}: v_max must be > v_min, got v_min={float(self.v_min)}, v_max={float(self.v_max)}.")
         except TypeError:
             pass
+        check_controller_sizes(name, reference=self.reference, outputs=1, clf=self.clf, clf_size=2,
+                               clf_why="the RES-CLF of the error state [e, e_dot]")
 
     def init(self, t0, x0):
         """No internal state."""

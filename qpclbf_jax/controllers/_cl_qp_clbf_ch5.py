@@ -13,6 +13,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from .._misc import as_float
+from .._validation import check_controller_sizes
 from ..certificates import QuadraticCLF
 from ..estimators import KinematicKalmanFilter
 from ..estimators._kalman import SmootherState
@@ -64,6 +65,7 @@ class SmootherCLQPCLBF(AbstractController):
     def __check_init__(self):
         if isinstance(self.model, AbstractIsolatedPlant) and self.model.order != 2:
             raise ValueError(f"SmootherCLQPCLBF.model must have order n = 2 (the smoother estimates x''), got n = {self.model.order}.")
+        check_controller_sizes("SmootherCLQPCLBF", reference=self.reference, outputs=1)
         _check_outer("SmootherCLQPCLBF", self.model, self.clf, self.u_max, self.slack_weight, self.barrier_lower,
                      self.barrier_upper, self.barrier_gains, self.theta0, self.law.num_parameters)
 

@@ -20,6 +20,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from .._misc import as_float, as_inexact
+from .._validation import check_controller_sizes
 from ..certificates import (
     QuadraticCLF,
     control_bound_rows,
@@ -235,6 +236,7 @@ class FCLQPCLBF(AbstractController):
 
     def __check_init__(self):
         _check_gain_scalar("FCLQPCLBF", "record_period", self.record_period, positive=False)
+        check_controller_sizes("FCLQPCLBF", reference=self.reference, outputs=1)
         if isinstance(self.model, AbstractIsolatedPlant):
             r = jax.eval_shape(self.model.regressor, jnp.zeros((self.model.order,))).shape[0]
             if r + 1 != self.law.num_parameters:

@@ -21,6 +21,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
 from .._misc import as_float
+from .._validation import check_controller_sizes
 from ..certificates import RESCLF
 from ..laws import HistoryStack
 from ..sim._signals import AbstractReference
@@ -105,6 +106,8 @@ class QPARCLBF(AbstractController):
             raise ValueError(f"{name}.W1_0 must have shape (4, n_h) (z = [b_in, x1, x2, u*]), got {self.W1_0.shape}.")
         if self.W2_0.shape != (self.W1_0.shape[1] + 1,):
             raise ValueError(f"{name}.W2_0 must have shape (n_h + 1,) = ({self.W1_0.shape[1] + 1},), got {self.W2_0.shape}.")
+        check_controller_sizes(name, reference=self.reference, outputs=1, clf=self.clf, clf_size=2,
+                               clf_why="the RES-CLF of the error state [e, e_dot]")
 
     @staticmethod
     def initial_weights(key, hidden: int = 8, scale: float = 3.0, dtype=float):

@@ -24,6 +24,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from .._misc import as_float
+from .._validation import check_controller_sizes
 from ..certificates import RESCLF
 from ..qp import ActiveSetQP
 from ..sim._signals import AbstractReference
@@ -75,6 +76,7 @@ class QPCLBFFL(AbstractController):
     def __check_init__(self):
         if not isinstance(self.model, StrictFeedbackModel):
             raise ValueError(f"QPCLBFFL.model must be a StrictFeedbackModel, got {type(self.model).__name__}.")
+        check_controller_sizes("QPCLBFFL", reference=self.reference, outputs=1)
         m = 2 * self.model.num_dof
         if self.clf.P.shape != (m, m):
             raise ValueError(

@@ -26,6 +26,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float, Int
 
 from .._misc import as_float
+from .._validation import check_controller_sizes
 from ..certificates import QuadraticCLF, rclf_row, robust_term_norm
 from ..estimators import KinematicKalmanFilter
 from ..estimators._kalman import SmootherState
@@ -248,6 +249,7 @@ class QPIRCLF(AbstractController):
     capacity: int = eqx.field(static=True, default=31)
 
     def __check_init__(self):
+        check_controller_sizes("QPIRCLF", reference=self.reference, outputs=getattr(self.model, "num_active", None))
         check_common("QPIRCLF", self.model, self.clf, self.reference, self.u_min, self.u_max, self.slack_weight,
                      self.bound_slack_weight, self.dt)
         p = self.model.parameters().shape[0] + self.model.num_active

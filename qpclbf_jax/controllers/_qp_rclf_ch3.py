@@ -13,6 +13,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from .._misc import as_float
+from .._validation import check_controller_sizes
 from ..certificates import QuadraticCLF
 from ..estimators import KinematicKalmanFilter
 from ..laws._concurrent_learning import ConcurrentLearning
@@ -58,6 +59,7 @@ class AdaptiveQPRCLF(AbstractController):
     capacity: int = eqx.field(static=True, default=31)
 
     def __check_init__(self):
+        check_controller_sizes("AdaptiveQPRCLF", reference=self.reference, outputs=getattr(self.model, "num_active", None))
         check_common("AdaptiveQPRCLF", self.model, self.clf, self.reference, self.u_min, self.u_max,
                      self.slack_weight, self.bound_slack_weight, self.dt)
         _check_gain("AdaptiveQPRCLF", self.robust_gain)
@@ -99,6 +101,7 @@ class QPRCLF(AbstractController):
     capacity: int = eqx.field(static=True, default=1)
 
     def __check_init__(self):
+        check_controller_sizes("QPRCLF", reference=self.reference, outputs=getattr(self.model, "num_active", None))
         check_common("QPRCLF", self.model, self.clf, self.reference, self.u_min, self.u_max, self.slack_weight,
                      self.bound_slack_weight, self.dt)
         _check_gain("QPRCLF", self.robust_gain)
