@@ -225,7 +225,8 @@ def simulate(
     return _simulate(
         plant, controller, x0, disturbance, measurement_noise, solver,
         num_steps, float(dt), substeps, save_every, window,
-        float(divergence_bound), (lost_bound, lost_barrier_tolerance), float(t0), {False: False, True: "block"}.get(checkpoint, checkpoint), control == "continuous", unroll,
+        # The lost bounds are array leaves: changing them does not recompile.
+        float(divergence_bound), (jnp.asarray(lost_bound, dtype), jnp.asarray(lost_barrier_tolerance, dtype)), float(t0), {False: False, True: "block"}.get(checkpoint, checkpoint), control == "continuous", unroll,
     )
 
 
