@@ -236,7 +236,7 @@ def parse_scenario(data: dict, source: str = "<dict>") -> Scenario:
         fail("<root>", "expected a table")
     unknown = sorted(set(data) - TOP_LEVEL)
     if unknown:
-        fail(unknown[0], f"unknown table{did_you_mean(unknown[0], TOP_LEVEL)}; expected one of {sorted(TOP_LEVEL)}")
+        fail(unknown[0], f"unknown field{did_you_mean(unknown[0], TOP_LEVEL)}; expected one of {sorted(TOP_LEVEL)}")
     if "scenario" not in data:
         fail("scenario", "required table missing")
     head = check_table("scenario", data["scenario"], SCENARIO_FIELDS)
