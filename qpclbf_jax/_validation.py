@@ -135,7 +135,8 @@ def guard_traced_gains(controller, value):
     if not checks:
         return value
     flags = jnp.stack([v for _, v, _ in checks])
-    messages = [f"simulate: a traced {type(controller).__name__}.{n} is outside its range; it must hold {a}" for n, _, a in checks]
+    owner = type(controller).__name__
+    messages = [f"simulate: a traced {owner}.{n} is outside its range; it must hold {a}" for n, _, a in checks]
     return eqx.branched_error_if(value, jnp.any(flags), jnp.argmax(flags), messages)
 
 
@@ -163,7 +164,8 @@ def check_controller_sizes(owner: str, *, reference=None, outputs: int | None = 
     if clf is not None and clf_size is not None and hasattr(clf, "P"):
         check_square(owner, "clf.P", clf.P, clf_size, clf_why or f"the CLF of the {clf_size}-dimensional error state")
     if theta0 is not None and theta_size is not None:
-        check_shape(owner, "theta0", theta0, (theta_size,), theta_why or f"one entry per parameter of the model, r = {theta_size}")
+        why = theta_why or f"one entry per parameter of the model, r = {theta_size}"
+        check_shape(owner, "theta0", theta0, (theta_size,), why)
 
 
 def regressor_size(model, state_dim: int) -> int:

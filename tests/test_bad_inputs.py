@@ -59,8 +59,9 @@ def _add_disturbance(**spec):
     return lambda data: data.setdefault("disturbance", []).append(spec)
 
 
-E22, E23, C1, C2, C3 = "e2.2-baseline-surface", "e2.3-arclbf-push", "ch3-c1-foot-leg", "ch3-c2-foot-leg-push", "ch3-c3-crane"
-C3S, C4, C4S, C5, C5S = "ch3-sweep-foot-leg", "ch4-flexible-joint", "ch4-sweep-flexible-joint", "ch5-case1-mass-damper", "ch5-sweep-case1"
+E22, E23 = "e2.2-baseline-surface", "e2.3-arclbf-push"
+C1, C2, C3, C3S = "ch3-c1-foot-leg", "ch3-c2-foot-leg-push", "ch3-c3-crane", "ch3-sweep-foot-leg"
+C4, C4S, C5, C5S = "ch4-flexible-joint", "ch4-sweep-flexible-joint", "ch5-case1-mass-damper", "ch5-sweep-case1"
 
 # (id, shipped scenario, mutation, the field the message names, the allowed values it states)
 SCENARIO_CASES = [

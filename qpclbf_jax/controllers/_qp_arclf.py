@@ -112,9 +112,10 @@ class QPARCLF(AbstractController):
             raise ValueError(f"{name}.smoother must be a KinematicKalmanFilter when derivative='smoother'.")
         if not isinstance(self.capacity, int) or self.capacity < 1:
             raise ValueError(f"{name}.capacity must be an int >= 1, got {self.capacity!r}.")
-        check_controller_sizes(name, reference=self.reference, outputs=1, clf=self.clf, clf_size=2,
-                               theta0=self.theta0, theta_size=regressor_size(self.model, 2) if isinstance(self.model, AbstractSecondOrderPlant) else None,
-                               clf_why="the RES-CLF of the error state [e, e_dot]", theta_why="one weight per entry of the model's regressor Phi(x)")
+        r = regressor_size(self.model, 2) if isinstance(self.model, AbstractSecondOrderPlant) else None
+        check_controller_sizes(name, reference=self.reference, outputs=1, clf=self.clf, clf_size=2, theta0=self.theta0,
+                               theta_size=r, clf_why="the RES-CLF of the error state [e, e_dot]",
+                               theta_why="one weight per entry of the model's regressor Phi(x)")
 
     def init(self, t0, x0):
         r"""$\hat\theta(0)$; an empty stack; no pending sample."""

@@ -238,7 +238,8 @@ def format_table(scenario, output) -> str:
     else:
         names = ["rmse", "rmse_rate", "rms_u", "peak_u", "barrier_violation", "relaxed_fraction"]
         name_w = max(28, max(len(v) for v in output["results"]) + 2)
-        lines.append(f"{'variant':<{name_w}}" + "".join(f"{METRIC_LABELS.get(m, m):>26}" for m in names) + f"{'diverged / lost':>18}")
+        lines.append(f"{'variant':<{name_w}}" + "".join(f"{METRIC_LABELS.get(m, m):>26}" for m in names)
+                     + f"{'diverged / lost':>18}")
         for label, res in output["results"].items():
             lines.append(f"{label:<{name_w}}" + "".join(f"{float(np.ravel(res[m])[0]):>26.4g}" for m in names)
                          + f"{_flag_counts(res):>18}")

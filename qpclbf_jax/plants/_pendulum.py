@@ -78,8 +78,9 @@ class InvertedPendulum(AbstractSecondOrderPlant):
             ValueError: For a concrete $\Delta \le -1$ (the sign of the plant would flip), with the sweep
                 axes' sentence; a traced one stops the run through `equinox.error_if`.
         """
-        delta_theta = check_greater_than("InvertedPendulum.perturbed", "delta_theta", as_inexact(delta_theta), -1.0, uncertainty_message)
-        delta_b = check_greater_than("InvertedPendulum.perturbed", "delta_b", as_inexact(delta_b), -1.0, uncertainty_message)
+        owner = "InvertedPendulum.perturbed"
+        delta_theta = check_greater_than(owner, "delta_theta", as_inexact(delta_theta), -1.0, uncertainty_message)
+        delta_b = check_greater_than(owner, "delta_b", as_inexact(delta_b), -1.0, uncertainty_message)
         factor_theta = (1.0 + delta_theta).astype(self.theta.dtype)
         factor_b = (1.0 + delta_b).astype(self.b.dtype)
         return eqx.tree_at(lambda p: (p.theta, p.b), self, (factor_theta * self.theta, factor_b * self.b))

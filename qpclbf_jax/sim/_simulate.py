@@ -80,7 +80,8 @@ def _validate_window(metrics_window, t0, dt, num_steps):
     try:
         start, end = (float(w) for w in metrics_window)
     except (TypeError, ValueError):
-        raise ValueError(f"simulate: `metrics_window` must be a pair (t_start, t_end) of numbers, got {metrics_window!r}.") from None
+        message = f"simulate: `metrics_window` must be a pair (t_start, t_end) of numbers, got {metrics_window!r}."
+        raise ValueError(message) from None
     last = t0 + (num_steps - 1) * dt
     allowed = f"a pair t_start <= t_end that holds at least one control sample of [t0, t0 + (N-1) dt] = [{t0:g}, {last:g}]"
     if math.isnan(start) or math.isnan(end) or not start <= end:
@@ -226,7 +227,8 @@ def simulate(
         plant, controller, x0, disturbance, measurement_noise, solver,
         num_steps, float(dt), substeps, save_every, window,
         # The lost bounds are array leaves: changing them does not recompile.
-        float(divergence_bound), (jnp.asarray(lost_bound, dtype), jnp.asarray(lost_barrier_tolerance, dtype)), float(t0), {False: False, True: "block"}.get(checkpoint, checkpoint), control == "continuous", unroll,
+        float(divergence_bound), (jnp.asarray(lost_bound, dtype), jnp.asarray(lost_barrier_tolerance, dtype)),
+        float(t0), {False: False, True: "block"}.get(checkpoint, checkpoint), control == "continuous", unroll,
     )
 
 
