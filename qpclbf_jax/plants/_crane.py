@@ -9,7 +9,6 @@ so the cart row reads $(m+M)\ddot x + ml\cos\theta\,\ddot\theta - ml\sin\theta\,
 $\ddot x = \vartheta(\dot\theta^2\sin\theta - \ddot\theta\cos\theta) + u/(m+M)$ with $\vartheta = ml/(m+M)$ (3.70).
 """
 
-import math
 from typing import ClassVar
 
 import equinox as eqx
