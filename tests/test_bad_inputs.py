@@ -195,6 +195,12 @@ def _pendulum_clf_kwargs(**overrides):
     return kwargs
 
 
+@functools.cache
+def _clf_3x3():
+    # A valid 2x2 RES-CLF with a 3x3 P swapped in (no second Riccati solve to compile).
+    return eqx.tree_at(lambda c: c.P, rapid_exponential_clf(jnp.eye(2), 2.0), jnp.eye(3))
+
+
 def _arclf(**overrides):
     return QPARCLF(**_pendulum_clf_kwargs(**{"eta_a": 1.0, "eta_b": 1.0, "theta0": jnp.zeros(2), **overrides}))
 
@@ -221,12 +227,12 @@ API_CASES = [
     ("window-not-a-pair", lambda: _run(metrics_window=(0.0,)), r"metrics_window", r"pair \(t_start, t_end\)"),
     ("lost-bound-negative", lambda: _run(lost_bound=-1.0), r"lost_bound", r"number > 0"),
     ("lost-barrier-string", lambda: _run(lost_barrier_tolerance="x"), r"lost_barrier_tolerance", r"number > 0"),
-    ("clf-size", lambda: QPCLF(**_pendulum_clf_kwargs(clf=rapid_exponential_clf(jnp.eye(3), 2.0))), r"QPCLF\.clf\.P",
+    ("clf-size", lambda: QPCLF(**_pendulum_clf_kwargs(clf=_clf_3x3())), r"QPCLF\.clf\.P",
      r"shape \(2, 2\)"),
     ("reference-size", lambda: QPCLF(**_pendulum_clf_kwargs(reference=SinusoidReference(jnp.array([0.5, 0.5, 0.5]), 1.0))),
      r"QPCLF\.reference", r"1 component"),
     ("arclf-theta0-size", lambda: _arclf(theta0=jnp.zeros(3)), r"QPARCLF\.theta0", r"shape \(2,\)"),
-    ("arclf-clf-size", lambda: _arclf(clf=rapid_exponential_clf(jnp.eye(3), 2.0)), r"QPARCLF\.clf\.P", r"shape \(2, 2\)"),
+    ("arclf-clf-size", lambda: _arclf(clf=_clf_3x3()), r"QPARCLF\.clf\.P", r"shape \(2, 2\)"),
     ("arclf-reference-size", lambda: _arclf(reference=SinusoidReference(jnp.array([0.5, 0.5]), 1.0)), r"QPARCLF\.reference",
      r"1 component"),
     ("u-max-negative", lambda: make_qp_clf(u_max=-3.0), r"u_max", r"> 0"),
