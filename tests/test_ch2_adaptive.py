@@ -108,3 +108,53 @@ def test_arclf_matches_independent_numpy_loop():
     np.testing.assert_allclose(np.asarray(traj.final_x), ref["xs"][-1], atol=1e-9)
     np.testing.assert_allclose(np.asarray(traj.final_controller_state[0]), ref["thetas"][-1], atol=1e-9)
     np.testing.assert_allclose(np.asarray(traj.controller_states), ref["thetas"][:-1], atol=1e-9)
+
+
+# ---------------------------------------------------------------- difference targets: which regressor they pair with
+JERK, ACCEL0, VEL0 = 0.5, 1.0, 0.0  # x2(t) = v0 + a0 t + j t²/2, so ẋ2(t) = a0 + j t: constant jerk
+
+
+def _jerk_regressor(x):
+    r"""$\Phi(x) = [\sqrt{a_0^2 - 2jv_0 + 2jx_2}]$, and $\dot x_2 = \Phi(x)$ ($\theta^* = 1$, $u = 0$) has constant jerk $j$."""
+    return jnp.sqrt(ACCEL0**2 - 2 * JERK * VEL0 + 2 * JERK * x[1:2])
+
+
+def _jerk_state(t):
+    return jnp.array([VEL0 * t + ACCEL0 * t**2 / 2 + JERK * t**3 / 6, VEL0 + ACCEL0 * t + JERK * t**2 / 2])
+
+
+def test_interval_pairing_is_exact_for_constant_jerk_and_the_backward_one_is_not():
+    """The difference (x2,k − x2,k−1)/dt is the interval mean of ẋ2; with ẋ2 linear in t the interval pairing is exact."""
+    from qpclbf_jax.controllers._qp_arclf import difference_point
+
+    dt = 0.1  # large on purpose: the backward pairing's O(dt) error is j·dt/2 = 0.025
+    for t0 in (0.0, 0.7, 2.3):
+        x_prev, x_now = _jerk_state(t0), _jerk_state(t0 + dt)
+        target = (x_now[1] - x_prev[1]) / dt
+        stored = {p: float(difference_point(_jerk_regressor, p, x_prev, _jerk_regressor(x_prev), x_now)[0])
+                  for p in ("interval", "midpoint", "backward")}
+        assert abs(stored["interval"] - target) <= 1e-12, (t0, stored, target)
+        np.testing.assert_allclose(target - stored["backward"], JERK * dt / 2, rtol=1e-9)
+        assert 1e-6 < abs(stored["midpoint"] - target) < 0.05 * JERK * dt / 2  # O(dt²), not exact
+
+
+def test_arclf_stores_the_paired_regressor_of_each_mode():
+    """The controller's committed point is `difference_point` of its `pairing` (the wiring, for each mode)."""
+    from qpclbf_jax.controllers._qp_arclf import difference_point
+
+    x_prev, x_now, dt = jnp.array([0.3, -0.4]), jnp.array([0.31, -0.35]), 1e-2
+    for pairing in ("interval", "midpoint", "backward"):
+        c = make_arclf(pairing=pairing)
+        theta, d = c.init(jnp.asarray(0.0), x_prev)
+        u, d, _ = c.sample(jnp.asarray(0.0), x_prev, theta, d)
+        _, d, _ = c.sample(jnp.asarray(dt), x_now, theta, d)
+        phi = difference_point(c.model.regressor, pairing, x_prev, c.model.regressor(x_prev), x_now)
+        np.testing.assert_allclose(np.asarray(d.stack.regressors[0, 0]), np.asarray(phi), rtol=1e-14)
+        np.testing.assert_allclose(float(d.stack.targets[0, 0]), (float(x_now[1] - x_prev[1])) / dt - float(u[0]), rtol=1e-12)
+
+
+def test_arclf_pairing_is_validated():
+    import pytest
+
+    with pytest.raises(ValueError, match="pairing"):
+        make_arclf(pairing="forward")

@@ -80,3 +80,67 @@ def test_cli_quick_run_writes_json_and_png(tmp_path):
     assert len(doc["results"]["QP-CLF (Kr=0)"]["rmse"]) == 3
     assert (tmp_path / "e2.2-baseline-surface_rmse.png").stat().st_size > 10_000
     assert all("held" in c for c in doc["claims"])
+
+
+# ---------------------------------------------------------------- quick mode tests what full mode tests
+def test_quick_event_times_fall_inside_the_horizon_for_every_shipped_scenario():
+    from qpclbf_jax.experiments import quick_version
+    from qpclbf_jax.experiments._run import event_windows
+
+    checked = 0
+    for name in available_scenarios():
+        full = load_scenario(name)
+        quick = quick_version(full)
+        horizon = quick.simulation["t_final"]
+        full_windows, quick_windows = event_windows(full), event_windows(quick)
+        assert len(full_windows) == len(quick_windows), name
+        for (s_full, _), (start, end) in zip(full_windows, quick_windows, strict=True):
+            if s_full < full.simulation["t_final"]:  # an event of the full run is an event of the quick run
+                assert 0.0 <= start < end <= horizon or start == end < horizon, (name, start, end, horizon)
+                checked += 1
+        # The order of the events is kept (the second push still follows the first).
+        order = sorted(range(len(full_windows)), key=lambda i: full_windows[i][0])
+        assert order == sorted(range(len(quick_windows)), key=lambda i: quick_windows[i][0]), name
+    assert checked >= 6  # E2.3, E2.4 (one push each), Ch.3 Conditions 2 and 4 (two each)
+
+
+def test_quick_push_keeps_its_impulse_and_order():
+    from qpclbf_jax.experiments import quick_version
+
+    quick = quick_version(load_scenario("ch3-c4-crane-push"))  # pushes at 30 s and 60 s, 1 s each, over 100 s
+    pushes = [d for d in quick.disturbances if d["type"] == "push"]
+    assert [(p["start"], p["duration"]) for p in pushes] == [(1.5, 1.0), (3.0, 1.0)]
+
+
+def test_a_quick_claim_with_no_event_is_not_tested():
+    """A push claim on a run that has no push inside its horizon is held=None ('not tested'), never 'held'."""
+    import dataclasses
+
+    import numpy as np
+
+    from qpclbf_jax.experiments._claims import _REGISTRY, claim_verdict
+
+    scenario = load_scenario("e2.3-arclbf-push")
+    no_push = dataclasses.replace(scenario, disturbances=[{**d, "start": 100.0} for d in scenario.disturbances])
+
+    class _Traj:  # just what the E2.3 claims read
+        ts = np.linspace(0.0, 5.0, 51)
+        diagnostics = type("D", (), {"tracking_error": np.zeros((51, 1)), "v_opt": np.zeros((51, 1))})()
+        controller_states = (np.zeros((51, 4, 8)), np.ones((51, 9)))
+        discrete_states = None
+
+    import jax
+
+    from qpclbf_jax.laws import HistoryStack
+
+    _Traj.discrete_states = type("S", (), {"stack": jax.vmap(lambda _: HistoryStack.empty(5, (1, 4)))(np.arange(51))})()
+    output = {"trajectories": {"QP-ARCLBF": _Traj()}, "results": {"QP-ARCLBF": {"barrier_violation": 0.0, "rmse": 0.01}}}
+    claims = _REGISTRY["e2.3-arclbf-push"](no_push, output)
+    push_claims = [c for c in claims if "push" in c["claim"]]
+    assert push_claims and all(claim_verdict(c) == "not tested" for c in push_claims)
+    claims = _REGISTRY["e2.3-arclbf-push"](scenario, output)  # with the push inside the horizon it is evaluated
+    assert all(c["held"] is True for c in claims if "push" in c["claim"])
+    e24 = load_scenario("e2.4-dbeta-grid")
+    e24_no_push = dataclasses.replace(e24, disturbances=[{**d, "start": 100.0} for d in e24.disturbances])
+    claims = _REGISTRY["e2.4-dbeta-grid"](e24_no_push, {"axes": {"disturbance.0.magnitude": [3.0]}, "results": {}})
+    assert claims and all(claim_verdict(c) == "not tested" for c in claims)

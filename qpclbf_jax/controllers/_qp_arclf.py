@@ -10,7 +10,18 @@ $v_{opt}$ solves (2.40) exactly (closed form of the QP core). Recorded points li
 evaluation, as the proof requires. The acceleration at a recorded point comes from either
 
 - `"difference"` (spec §8 #12 default): $(x_{2,k} - x_{2,k-1})/(t_k - t_{k-1})$, committed one sample
-  later, exact on average under the zero-order hold without noise; or
+  later. Under the zero-order hold ($u$ constant on $[t_{k-1}, t_k]$) this is *exactly* the interval mean
+  $\frac1{\Delta t}\int_{t_{k-1}}^{t_k}\dot x_2\,dt = \theta^T\bar\Phi + b\,u_{k-1}$ with
+  $\bar\Phi = \frac1{\Delta t}\int\Phi(x(t))\,dt$, so the regressor it is stored with decides the error
+  (`pairing`, the thesis is silent, spec §8 #12):
+
+  - `"interval"` (default): $\bar\Phi \approx \tfrac12(\Phi(x_{k-1}) + \Phi(x_k))$ (trapezoid), $O(\Delta t^2)$, and
+    exact whenever $\theta^T\Phi(x(t))$ is linear in $t$ over the interval (constant jerk);
+  - `"midpoint"`: $\Phi(\tfrac12(x_{k-1} + x_k))$, also $O(\Delta t^2)$;
+  - `"backward"`: $\Phi(x_{k-1})$, the literal one-sample pairing, off by $\tfrac{\Delta t}2\,\theta^T\dot\Phi$ ($O(\Delta t)$).
+
+  All three are causal (both ends are known at $t_k$). At the nominal E2.2 cell the stored stack's
+  least-squares residual is 1.3e-5 with `"backward"` and below 1e-8 with the $O(\Delta t^2)$ pairings; or
 - `"smoother"`: the optimal fixed-point Kalman smoother of `estimators` ($L$ samples of delay;
   one pending point at a time), the thesis's "fixed-point smoother".
 """
@@ -30,11 +41,31 @@ from ._baselines_ch2 import _check_positive
 from ._ch2_outer import make_diagnostics, outer_layer, tracking_error_state
 
 
+PAIRINGS = ("interval", "midpoint", "backward")
+
+
+def difference_point(regressor_fn, pairing: str, previous_state, previous_regressor, state):
+    r"""The regressor stored with the backward-difference target over $[t_{k-1}, t_k]$ (see `pairing`).
+
+    Args:
+        regressor_fn: $x \mapsto \Phi(x)$.
+        pairing: `"interval"`, `"midpoint"` or `"backward"`.
+        previous_state: $x_{k-1}$.
+        previous_regressor: $\Phi(x_{k-1})$ (already evaluated at $t_{k-1}$).
+        state: $x_k$.
+    """
+    if pairing == "interval":
+        return 0.5 * (previous_regressor + regressor_fn(state))
+    if pairing == "midpoint":
+        return regressor_fn(0.5 * (previous_state + state))
+    return previous_regressor
+
+
 class PendingSample(eqx.Module):
     """The last sample, committed to the stack once its acceleration is known."""
 
     regressor: Float[Array, " r"]
-    velocity: Float[Array, ""]
+    state: Float[Array, " n"]
     control: Float[Array, ""]
     time: Float[Array, ""]
     valid: Bool[Array, ""]
@@ -82,6 +113,8 @@ class QPARCLF(AbstractController):
         record_threshold: $\varepsilon_{rec}$ of the novelty test.
         capacity: History-stack size $m_{max}$ (static).
         derivative: `"difference"` or `"smoother"` (static).
+        pairing: Regressor paired with a difference target: `"interval"` (default), `"midpoint"` or
+            `"backward"` (the literal $\Phi(x_{k-1})$), see the module docstring (static).
         smoother: The Kalman fixed-point smoother used in smoother mode.
     """
 
@@ -98,6 +131,7 @@ class QPARCLF(AbstractController):
     record_threshold: Float[Array, ""] = eqx.field(converter=as_float, default=0.1)
     capacity: int = eqx.field(static=True, default=5)
     derivative: str = eqx.field(static=True, default="difference")
+    pairing: str = eqx.field(static=True, default="interval")
     smoother: KinematicKalmanFilter | None = None
 
     def __check_init__(self):
@@ -107,6 +141,8 @@ class QPARCLF(AbstractController):
             _check_positive(name, field, getattr(self, field), allow_zero=zero_ok)
         if self.derivative not in ("difference", "smoother"):
             raise ValueError(f"{name}.derivative must be 'difference' or 'smoother', got {self.derivative!r}.")
+        if self.pairing not in PAIRINGS:
+            raise ValueError(f"{name}.pairing must be one of {PAIRINGS}, got {self.pairing!r}.")
         if self.derivative == "smoother" and self.smoother is None:
             raise ValueError(f"{name}.smoother must be a KinematicKalmanFilter when derivative='smoother'.")
         if not isinstance(self.capacity, int) or self.capacity < 1:
@@ -118,7 +154,7 @@ class QPARCLF(AbstractController):
         r = self.theta0.shape[0]
         theta0 = self.theta0.astype(dtype)
         zero = jnp.zeros((), dtype)
-        pending = PendingSample(jnp.zeros((r,), dtype), zero, zero, zero, jnp.asarray(False))
+        pending = PendingSample(jnp.zeros((r,), dtype), jnp.zeros_like(x0), zero, zero, jnp.asarray(False))
         stack = HistoryStack.empty(self.capacity, (1, r), dtype)
         if self.derivative == "difference":
             # No smoother state at all: the closed loop's carry (and reverse mode's tape of it, one copy per
@@ -132,8 +168,9 @@ class QPARCLF(AbstractController):
         stack = discrete.stack
         if self.derivative == "difference":
             p = discrete.pending
-            accel = (x[1] - p.velocity) / jnp.where(p.valid, t - p.time, 1.0)
-            stack, _ = stack.record(p.regressor, accel - self.b0 * p.control, self.record_threshold, p.valid)
+            accel = (x[1] - p.state[1]) / jnp.where(p.valid, t - p.time, 1.0)
+            regressor = difference_point(self.model.regressor, self.pairing, p.state, p.regressor, x)
+            stack, _ = stack.record(regressor, accel - self.b0 * p.control, self.record_threshold, p.valid)
             return discrete, stack, None
         phi = self.model.regressor(x)
         start = _novel(stack, phi, self.record_threshold)
@@ -152,7 +189,7 @@ class QPARCLF(AbstractController):
         u, v_opt, rho, status, V = outer_layer(
             self.clf, self.robust_gain, self.slack_weight, self.u_max, self.b0, xi, y_d_ddot, v_ad
         )
-        pending = PendingSample(phi, x[1], u, t, jnp.asarray(True))
+        pending = PendingSample(phi, x, u, t, jnp.asarray(True))
         new = CLDiscreteState(stack, pending, discrete.smoother, discrete.smoothing_regressor, discrete.smoothing_control)
         if smoothing is not None:
             began, phi_now = smoothing

@@ -5,6 +5,7 @@ import jax.numpy as jnp
 
 from ..certificates import rapid_exponential_clf
 from ..controllers import QPARCLBF, QPARCLF, QPCLBF, QPCLF
+from ..controllers._qp_arclf import PAIRINGS
 from ..estimators import KinematicKalmanFilter
 from ..plants import InvertedPendulum
 from ._registry import ControllerType, Field, PlantType, fail, register_controller, register_plant
@@ -66,9 +67,26 @@ def _arclf_extra_metrics(traj, plant, controller):
     err = theta - plant.theta[None]
     eps = jax.vmap(lambda stack, th: stack.residuals(th)[:, 0])(traj.discrete_states.stack, theta)
     counts = jnp.maximum(jnp.sum(traj.discrete_states.stack.mask), 1)
+    theta_ls, residual = stack_least_squares(traj.final_controller_state[1].stack)
     return {"rmse_theta": jnp.sqrt(jnp.mean(jnp.sum(err**2, axis=-1))),
             "rmse_eps": jnp.sqrt(jnp.sum(eps**2) / counts),
-            "theta_final": theta[-1]}
+            "theta_final": theta[-1], "stack_theta_ls": theta_ls, "stack_lsq_residual": residual}
+
+
+def stack_least_squares(stack):
+    r"""The least-squares fit of the final stack, $\theta_{ls} = H^{-1}b$, and its RMS residual over the stored points.
+
+    The residual $\sqrt{\mathrm{mean}_i(\Phi_i^T\theta_{ls} - \hat f_i)^2}$ measures how consistent the stored
+    targets are with *some* $\theta$ in span $\Phi$: the pairing error of the difference targets (and $\Delta b\,u$
+    when $b \ne b_0$). NaN while the stack is rank-deficient.
+    """
+    H, b = stack.normal_equations()
+    full = stack.rank() >= H.shape[0]
+    theta_ls = jnp.linalg.solve(jnp.where(full, H, jnp.eye(H.shape[0], dtype=H.dtype)), b)
+    theta_ls = jnp.where(full, theta_ls, jnp.nan)
+    res = stack.residuals(theta_ls)[:, 0]
+    count = jnp.maximum(jnp.sum(stack.mask), 1)
+    return theta_ls, jnp.where(full, jnp.sqrt(jnp.sum(jnp.where(stack.mask, res, 0.0) ** 2) / count), jnp.nan)
 
 
 def _arclf_figures(scenario, label, traj, plant, controller, out_dir):
@@ -167,6 +185,8 @@ CL_FIELDS = {
     "record_threshold": Field("number", 0.1, nonnegative=True, doc="novelty threshold of the stack"),
     "capacity": Field("int", 5, positive=True, doc="history-stack size"),
     "derivative": Field("string", "difference", choices=("difference", "smoother")),
+    "pairing": Field("string", "interval", choices=PAIRINGS,
+                     doc="regressor stored with a difference target: interval mean (default), midpoint, backward (literal)"),
     "smoother_lag": Field("int", 20, positive=True),
     "smoother_jerk_intensity": Field("number", 10.0, positive=True),
     "smoother_position_std": Field("number", 1e-3, positive=True),
@@ -190,7 +210,7 @@ def _build_arclf(spec, model, reference):
                                      spec["smoother_velocity_std"], lag=spec["smoother_lag"])
     return QPARCLF(**_outer(spec, model, reference), eta_a=spec["eta_a"], eta_b=spec["eta_b"],
                    theta0=jnp.asarray(spec["theta0"]), record_threshold=spec["record_threshold"],
-                   capacity=spec["capacity"], derivative=spec["derivative"], smoother=smoother)
+                   capacity=spec["capacity"], derivative=spec["derivative"], pairing=spec["pairing"], smoother=smoother)
 
 
 def _build_arclbf(spec, model, reference):
@@ -206,7 +226,8 @@ def _build_arclbf(spec, model, reference):
 
 register_controller("qp_arclf", ControllerType(
     fields={**OUTER_LAYER_FIELDS, **CL_FIELDS}, build=_build_arclf,
-    extra_metrics=_arclf_extra_metrics, extra_metric_names=("rmse_theta", "rmse_eps"), figures=_arclf_figures,
+    extra_metrics=_arclf_extra_metrics, extra_metric_names=("rmse_theta", "rmse_eps", "stack_lsq_residual"),
+    figures=_arclf_figures,
 ))
 register_controller("qp_arclbf", ControllerType(
     fields={**OUTER_LAYER_FIELDS, **BARRIER_FIELDS, **NN_FIELDS}, build=_build_arclbf, check=_check_velocity_bounds,

@@ -41,6 +41,11 @@ def _claim(text, held, detail, kind: str = "finding"):
     return {"claim": text, "held": None if held is None else bool(held), "detail": detail, "kind": kind}
 
 
+def events_in_horizon(scenario, kind: str = "push") -> bool:
+    """Whether the run has a `kind` disturbance starting inside its horizon (else claims about it are not tested)."""
+    return any(d["type"] == kind and d["start"] < scenario.simulation["t_final"] for d in scenario.disturbances)
+
+
 def claim_verdict(claim: dict) -> str:
     """'held', 'NOT held' or 'not tested'."""
     return {True: "held", False: "NOT held", None: "not tested"}[claim["held"]]
@@ -205,6 +210,13 @@ def _e2_2(scenario, output):
             corr = float(np.corrcoef(size.ravel(), m.ravel())[0, 1]) if m.size > 2 else float("nan")
             claims.append(_claim(f"(v) Fig. 2.6: the proposed {what} grows with the uncertainty (positive correlation with |Δθ|+|Δb|)",
                                  corr > 0 if np.isfinite(corr) else None, f"correlation {corr:.2f}; range {m.min():.3g}–{m.max():.3g}"))
+    if "stack_lsq_residual" in res[ours] and np.any(np.isclose(dth, 0.0)) and np.any(np.isclose(db, 0.0)):
+        i0, j0 = int(np.argmin(np.abs(dth))), int(np.argmin(np.abs(db)))
+        resid = float(res[ours]["stack_lsq_residual"][i0, j0])
+        theta_ls = np.asarray(res[ours]["stack_theta_ls"][i0, j0])
+        claims.append(_claim("the nominal cell's stored stack is consistent with θ* (least-squares RMS residual <= 1e-8, θ_ls within 1e-6 of θ*)",
+                             None if not np.isfinite(resid) else (resid <= 1e-8 and np.max(np.abs(theta_ls - np.asarray(scenario.plant['theta']))) <= 1e-6),
+                             f"residual {resid:.3g}; θ_ls = {np.round(theta_ls, 8).tolist()} (pairing: {next(v for v in scenario.variants if v['label'] == ours).get('pairing', '—')})"))
     if "rmse_theta" in res[ours]:
         m = res[ours]["rmse_theta"]
         claims.append(_claim("(v) ... but stays in a small ball (weight RMSE < 0.25‖θ*‖ ≈ 0.354 in every cell; 'small' is our reading)",
@@ -226,8 +238,10 @@ def _e2_3(scenario, output):
         rmse_late = np.sqrt(np.mean(e[window] ** 2)) if have else float("nan")
         claims.append(_claim(f"'{label}': accurate tracking once identified (RMSEx over 20–30 s < 0.02 rad)",
                              rmse_late < 0.02 if have else None, f"RMSEx(20–30 s) = {rmse_late:.4f} rad, overall {float(res['rmse']):.4f}"))
+        pushed = events_in_horizon(scenario)
         claims.append(_claim(f"'{label}': the velocity ZCBF holds through the push (Δv = 0 at the samples)",
-                             float(res["barrier_violation"]) <= 1e-9, f"Δv = {float(res['barrier_violation']):.3g} rad/s"))
+                             float(res["barrier_violation"]) <= 1e-9 if pushed else None,
+                             f"Δv = {float(res['barrier_violation']):.3g} rad/s" + ("" if pushed else "; no push inside the horizon")))
         rank = np.asarray(jax.vmap(lambda s: s.rank())(traj.discrete_states.stack))
         t4 = round(float(ts[np.argmax(rank >= 4)]), 2) if np.any(rank >= 4) else None
         W2 = np.asarray(traj.controller_states[1])
@@ -249,6 +263,8 @@ def _e2_4(scenario, output):
     labels = list(res)
     ours = _find(labels, "ARCLBF")
     d_values = np.asarray(axes["disturbance.0.magnitude"])
+    if not events_in_horizon(scenario):  # every claim below is about the response to the push
+        return [_claim("E2.4 (a)-(d): the d × β comparison through the push", None, "no push inside the horizon")]
     claims = []
     dv = res[ours]["barrier_violation"]
     claims.append(_claim("(a) the proposed Δv is unchanged and consistent across β and d (range <= 0.02 rad/s)",

@@ -46,15 +46,63 @@ class Progress:
             print(f"[{time.perf_counter() - self.t0:7.1f} s] {message}", file=self.stream, flush=True)
 
 
+QUICK_HORIZON = 5.0
+
+
+def _is_event_time(name: str) -> bool:
+    """An `[experiment]` key holding event onsets (scaled with the horizon in quick runs): `start`, `*_start`, `*_onset`."""
+    return name == "start" or name.endswith("_start") or name.endswith("_onset")
+
+
+def _scaled_event(start: float, duration: float | None, scale: float, horizon: float):
+    """An event's onset scaled with the horizon; its duration kept unless the scaled event would overrun it."""
+    start = start * scale
+    if duration is None:
+        return start, None
+    return start, (duration if start + duration <= horizon else duration * scale)
+
+
+def event_windows(scenario) -> list[tuple[float, float]]:
+    """`(start, end)` of every timed event of a scenario: each `push` disturbance, each `[experiment]` onset."""
+    windows = [(float(d["start"]), float(d["start"] + d["duration"])) for d in scenario.disturbances if d["type"] == "push"]
+    for name, value in (scenario.experiment or {}).items():
+        if _is_event_time(name):
+            windows += [(float(v), float(v)) for v in np.atleast_1d(np.asarray(value, float))]
+    return windows
+
+
 def quick_version(scenario):
-    """A reduced copy for smoke runs: horizon ≤ 5 s and at most 3 points per sweep axis."""
+    """A reduced copy for smoke runs: horizon ≤ 5 s and at most 3 points per sweep axis.
+
+    Quick runs test what full runs test: every timed event (a `push` disturbance's onset, an
+    `[experiment]` key named `start`, `*_start` or `*_onset`) is moved by the same factor as the
+    horizon, so it happens inside the shortened run; a push keeps its duration (its impulse is what
+    the claims test) unless the scaled push would overrun the horizon, then its duration is scaled
+    too. Claims that still cannot be evaluated (no barrier approached, a window past the horizon)
+    are reported "not tested" by the claims themselves.
+    """
     scenario = dataclasses.replace(scenario)
     sim = dict(scenario.simulation)
-    t_final = min(sim["t_final"], 5.0)
+    t_final = min(sim["t_final"], QUICK_HORIZON)
+    scale = t_final / sim["t_final"]
     steps = round(t_final / sim["dt"])
     save_every = sim["save_every"] if steps % sim["save_every"] == 0 else 1
     sim.update(t_final=t_final, save_every=save_every, metrics_window=[min(sim["metrics_window"][0], t_final / 2), t_final])
     scenario.simulation = sim
+    disturbances = []
+    for d in scenario.disturbances:
+        d = dict(d)
+        if d["type"] == "push":
+            d["start"], d["duration"] = _scaled_event(d["start"], d["duration"], scale, t_final)
+        disturbances.append(d)
+    scenario.disturbances = disturbances
+    if scenario.experiment:
+        experiment = dict(scenario.experiment)
+        for name, value in experiment.items():
+            if _is_event_time(name):
+                values = np.asarray(value, float) * scale
+                experiment[name] = values.tolist() if np.ndim(value) else float(values)
+        scenario.experiment = experiment
     if scenario.sweep is not None:
         axes = {k: (v if len(v) <= 3 else [v[0], v[len(v) // 2], v[-1]]) for k, v in scenario.sweep["axes"].items()}
         scenario.sweep = {**scenario.sweep, "axes": axes}

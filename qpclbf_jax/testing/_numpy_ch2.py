@@ -122,9 +122,13 @@ def _sigma_min(Z, mask):
 def numpy_arclf_loop(
     theta_true, b_true, *, theta0=(0.0, 0.0), b0=1.0, gamma=2.0, q=(1.0, 1.0), robust_gain=1.2, slack_weight=100.0,
     u_max=3.0, eta_a=1.0, eta_b=1.0, capacity=5, threshold=0.1, amplitude=0.5, omega=1.0, x0=(0.0, 0.0),
-    t_final=1.0, dt=1e-3,
+    t_final=1.0, dt=1e-3, pairing="interval",
 ):
     """QP-ARCLF (spec §4.5) with one-sample-difference targets, one step at a time in NumPy.
+
+    `pairing="interval"` stores each target (x2_k − x2_{k−1})/dt − b0 u_{k−1} with the mean
+    (Φ(x_{k−1}) + Φ(x_k))/2 of the regressor over the interval the difference averages ẋ2 over;
+    `"backward"` stores it with Φ(x_{k−1}).
 
     The plant and θ̂ are integrated jointly by RK4 with u and the stack frozen over the interval.
 
@@ -135,6 +139,8 @@ def numpy_arclf_loop(
     D = np.diag([1.0 / gamma, 1.0])
     P_gamma = D @ P @ D
     alpha3 = min(q) / np.linalg.eigvalsh(P).max()
+    if pairing not in ("interval", "backward"):
+        raise ValueError(f"pairing must be 'interval' or 'backward', got {pairing!r}")
     theta_true = np.asarray(theta_true, float)
     Z = np.zeros((capacity, 2))
     f_hat = np.zeros(capacity)
@@ -167,6 +173,8 @@ def numpy_arclf_loop(
         if pending is not None:  # commit the previous sample (spec §4.5 step 2)
             phi_c, x2_prev, u_prev = pending
             target = (x[1] - x2_prev) / dt - b0 * u_prev
+            if pairing == "interval":
+                phi_c = 0.5 * (phi_c + phi_of(x))
             norm = np.linalg.norm(phi_c)
             novel = norm > 1e-9 and (not has_last or np.sum((phi_c - last) ** 2) / norm >= threshold)
             if novel:

@@ -5,7 +5,8 @@ pendulum (2.86), the RES-CLF (2.27)–(2.33) with $P_\gamma = D P D$, the closed
 law (2.41)–(2.42), RK4 over θ̂ and the plant with $u$ and the stack held, and the history stack
 (Remark 5) with the novelty test and the σ_min-maximising replacement, each of its `capacity`
 slots a separate array. That is the same algorithm as `numpy_arclf_loop` (one-sample-difference
-targets), so it agrees with the library's `QPARCLF` + `simulate` to round-off.
+targets stored with the interval-mean regressor $\tfrac12(\Phi(x_{k-1}) + \Phi(x_k))$, or with
+$\Phi(x_{k-1})$ when `pairing="backward"`), so it agrees with the library's `QPARCLF` + `simulate` to round-off.
 
 It has two uses:
 
@@ -30,6 +31,7 @@ def _lambda_min_2x2(a, b, c):
 def straight_line_arclf_surface_cost(
     gains, theta_factor, b_factor, *, t_final, dt=1e-3, checkpoint=False, q=(1.0, 1.0), slack_weight=100.0, u_max=3.0,
     b0=1.0, theta0=(1.0, -1.0), capacity=5, threshold=0.1, amplitude=0.5, omega=1.0, effort_weight=0.1,
+    pairing="interval",
 ):
     r"""Mean over cells of RMSEx + `effort_weight`·RMSu of QP-ARCLF on perturbed pendulums.
 
@@ -50,6 +52,7 @@ def straight_line_arclf_surface_cost(
         amplitude: Reference amplitude ($y_d = a \sin\omega t$).
         omega: Reference frequency.
         effort_weight: Weight of RMSu in the cost.
+        pairing: `"interval"` (the trapezoid mean of Φ over the difference interval) or `"backward"` (Φ at its start).
 
     The defaults are the E2.2 settings of `benchmarks/bench_arclf_surface.py`.
     """
@@ -58,6 +61,8 @@ def straight_line_arclf_surface_cost(
     alpha3 = min(q) / float(np.linalg.eigvalsh(care).max())
     p00, p01, p11 = care[0, 0] / gamma**2, care[0, 1] / gamma, care[1, 1]  # P_γ = D P D, D = diag(1/γ, 1)
     theta_true0, theta_true1 = theta_factor * 1.0, theta_factor * -1.0
+    if pairing not in ("interval", "backward"):
+        raise ValueError(f"pairing must be 'interval' or 'backward', got {pairing!r}")
     steps = int(round(t_final / dt))
     zero = jnp.zeros_like(theta_factor)
     false = zero > 1.0
@@ -69,9 +74,12 @@ def straight_line_arclf_surface_cost(
     def step(s, k):
         t = k * dt
         x0, x1 = s["x"]
+        phi0, phi1 = jnp.sin(x0), x1 * jnp.abs(x1)
         # Commit the previous sample (its acceleration is now known), as the library's difference mode.
         target = (x1 - s["pending_velocity"]) / dt - b0 * s["pending_u"]
         c0, c1 = s["pending_phi"]
+        if pairing == "interval":  # the difference is the interval mean of ẋ2: pair it with the mean of Φ
+            c0, c1 = 0.5 * (c0 + phi0), 0.5 * (c1 + phi1)
         d0, d1 = stop(c0), stop(c1)  # recording decisions carry no gradient; the stored values do
         norm = jnp.sqrt(d0 * d0 + d1 * d1)
         novelty = ((d0 - stop(s["last"][0])) ** 2 + (d1 - stop(s["last"][1])) ** 2) / jnp.maximum(norm, 1e-9)
@@ -111,7 +119,6 @@ def straight_line_arclf_surface_cost(
         # Outer layer: RES-RCLF QP (2.40) in closed form, then (2.6).
         yd, yd1, yd2 = reference(t)
         e0, e1 = yd - x0, yd1 - x1
-        phi0, phi1 = jnp.sin(x0), x1 * jnp.abs(x1)
         th0, th1 = s["theta"]
         v_ad = th0 * phi0 + th1 * phi1
         V = p00 * e0 * e0 + 2.0 * p01 * e0 * e1 + p11 * e1 * e1
