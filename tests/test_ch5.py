@@ -234,3 +234,68 @@ def test_ch5_scenarios_quick(tmp_path):
         out = run_scenario(load_scenario(name), tmp_path, quick=True, progress=Progress(enabled=False))
         assert (tmp_path / f"{name}.json").exists() and out["claims"]
         assert all((tmp_path / f).exists() for f in out["figures"])
+
+
+# --- beyond the thesis: the robust eZCBF rows cover the (5.27) term D(Θ̃) ----------------------------
+def test_robust_ezcbf_margin_bounds_the_5_27_term(getkey):
+    r"""Any $v$ the robust rows admit keeps $h^{(r)} + KH \ge 0$ for every $\lvert b\rvert\lVert\tilde\Theta\rVert \le \bar\beta$.
+
+    Case 4's rows (n = r_h = 2) at random states: for each sampled $\tilde\Theta$ on the bound and $v$ in the
+    robust interval, $L_F^2h + L_GL_Fh\,(v + D) + KH \ge 0$ with $D = b\tilde\Theta^T\hat Y(v)$; the thesis's rows
+    alone admit a $v$ that violates it.
+    """
+    from qpclbf_jax.certificates import ecbf_lie_derivatives, exponential_cbf_row, robust_input_disturbance_rows
+    from qpclbf_jax.controllers._fcl_qp_clbf import _rows_to_interval, box_barriers
+
+    K = jnp.array([10.0, 25.0])
+    plant = UnderwaterVehicle()
+    worst_robust, worst_nominal = np.inf, np.inf
+    for _ in range(20):
+        X = jax.random.uniform(getkey(), (2,), minval=-0.6, maxval=0.6)
+        x_d_n = jax.random.uniform(getkey(), (), minval=-1.0, maxval=1.0)
+        basis = plant.regressor(X)
+        beta = float(jax.random.uniform(getkey(), (), minval=0.05, maxval=0.5))
+
+        def f_b(Y, x_d_n=x_d_n):
+            return jnp.concatenate([Y[1:], jnp.broadcast_to(x_d_n, (1,))])
+
+        h_d, Lg = ecbf_lie_derivatives(lambda Y: box_barriers(Y, -0.7, 0.7), f_b, lambda Y: jnp.array([0.0, 1.0]), X, 2)
+        A, b = exponential_cbf_row(h_d, Lg, K)
+        lo_n, up_n, _ = _rows_to_interval(A, b)
+        A_r, b_r = robust_input_disturbance_rows(A, b, beta, beta * jnp.linalg.norm(basis), x_d_n)
+        lo, up, bad = _rows_to_interval(A_r, b_r)
+        if bool(bad) or float(lo) > float(up):
+            continue
+        for v in np.linspace(float(lo), float(up), 5):
+            Y_hat = jnp.concatenate([jnp.reshape(x_d_n + v, (1,)), -basis])
+            for _ in range(8):  # |b| Θ̃ on the bound, random direction: D = b Θ̃ᵀŶ
+                d = jax.random.normal(getkey(), (2,))
+                D = beta * jnp.dot(d / jnp.linalg.norm(d), Y_hat)
+                lhs = h_d[:, 2] + Lg * (v + D) + K[0] * h_d[:, 1] + K[1] * h_d[:, 0]
+                worst_robust = min(worst_robust, float(jnp.min(lhs)))
+        # The thesis's rows: at the end of their interval the worst D of this size breaks (5.26).
+        for v in (float(lo_n), float(up_n)):
+            if np.isfinite(v):
+                Y_hat = jnp.concatenate([jnp.reshape(x_d_n + v, (1,)), -basis])
+                D_worst = beta * jnp.linalg.norm(Y_hat)
+                lhs = h_d[:, 2] + K[0] * h_d[:, 1] + K[1] * h_d[:, 0] + Lg * v - jnp.abs(Lg) * D_worst
+                worst_nominal = min(worst_nominal, float(jnp.min(lhs)))
+    assert worst_robust >= -1e-9, worst_robust
+    assert worst_nominal < -1e-3, worst_nominal
+
+
+def test_fcl_stack_bounds_the_parameter_error(case1):
+    r"""$\lVert\tilde\Theta\rVert \le \lVert\delta\rVert/\sigma_{min}(Z)$ along Case 1 (z_i = ΘᵀY_f,i exactly), and it is not vacuous."""
+    from qpclbf_jax.controllers import ParameterErrorBound
+
+    plant, ctrl, traj = case1
+    bound = ParameterErrorBound(jnp.array([1.0, 0.0, 0.0, 0.0]), jnp.array([20.0, 1.0, 10.0, 1.0]))
+    theta_hat = traj.controller_states.theta_hat
+    est = jax.vmap(bound.error_bound)(theta_hat, traj.discrete_states)
+    true = jnp.linalg.norm(theta_hat - plant.theta[None], axis=1)
+    assert bool(jnp.all(est >= true * (1 - 1e-6) - 1e-9)), float(jnp.min(est - true))
+    sigma = jax.vmap(lambda s: s.sigma_min())(traj.discrete_states)
+    used = np.asarray(sigma > bound.sigma_guard)
+    assert used.mean() > 0.5 and float(jnp.max((est / jnp.maximum(true, 1e-12))[used])) < 1e3  # the stack bound is in use
+    box_only = ParameterErrorBound(bound.theta_lower, bound.theta_upper, use_stack=False)
+    assert float(jnp.mean(jax.vmap(box_only.error_bound)(theta_hat, traj.discrete_states))) > float(jnp.mean(est))

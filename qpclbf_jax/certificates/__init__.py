@@ -7,6 +7,7 @@ from ._cbf import (
     exponential_cbf_row as exponential_cbf_row,
     lie_derivatives as lie_derivatives,
     pad_columns as pad_columns,
+    robust_input_disturbance_rows as robust_input_disturbance_rows,
     virtual_input_bounds as virtual_input_bounds,
     zcbf_row as zcbf_row,
 )
@@ -40,6 +41,7 @@ __all__ = [
     "ecbf_gains_from_poles",
     "ecbf_lie_derivatives",
     "exponential_cbf_row",
+    "robust_input_disturbance_rows",
     "integrator_chain",
     "lie_derivatives",
     "pad_columns",

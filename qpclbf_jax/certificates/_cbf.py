@@ -181,6 +181,45 @@ def exponential_cbf_row(
     return _barrier_rows(h_derivs[..., r] + KH, Lg, k, "Lg_Lf_rm1_h")
 
 
+def robust_input_disturbance_rows(
+    A: Float[ArrayLike, "k 1"],
+    b: Float[ArrayLike, " k"],
+    bound_slope: Float[ArrayLike, ""],
+    bound_offset: Float[ArrayLike, ""],
+    shift: Float[ArrayLike, ""],
+) -> tuple[Float[Array, "2k 1"], Float[Array, " 2k"]]:
+    r"""Tighten scalar-input barrier rows $A v \le b$ against an input disturbance $D$, $\lvert D\rvert \le c_0 + c_1\lvert v + w\rvert$.
+
+    The rows of `zcbf_row` / `exponential_cbf_row` (with $A = -L_gL_f^{r-1}h$) hold for $\dot x = f + g(v + D)$,
+    i.e. $L_f^rh + L_gL_f^{r-1}h\,(v + D) + KH \ge 0$ for *every* admissible $D$, iff
+    $A v + \lvert A\rvert\,(c_0 + c_1\lvert v + w\rvert) \le b$. The absolute value is convex, so this is
+    the pair of linear rows ($s = \pm1$)
+
+    $$(A + s\,c_1\lvert A\rvert)\,v \le b - \lvert A\rvert\,(c_0 + s\,c_1 w).$$
+
+    In Chapter 5, $D(\tilde\Theta) = b\,\tilde\Theta^T\hat Y$ with $\hat Y = [x_d^{(n)} + v;\ -\varphi(X)]$ is the term
+    that turns the eZCBF guarantee into (5.27); with $\lvert b\rvert\lVert\tilde\Theta\rVert \le \bar\beta$,
+    $\lvert D\rvert \le \bar\beta(\lvert x_d^{(n)} + v\rvert + \lVert\varphi(X)\rVert)$: $c_1 = \bar\beta$,
+    $c_0 = \bar\beta\lVert\varphi\rVert$, $w = x_d^{(n)}$.
+
+    Args:
+        A: Row coefficients, shape `(k, 1)` (one scalar input).
+        b: Right-hand sides, shape `(k,)`.
+        bound_slope: $c_1 \ge 0$.
+        bound_offset: $c_0 \ge 0$.
+        shift: $w$.
+
+    Returns:
+        `(A', b')`, shapes `(2k, 1)` and `(2k,)`: the rows for $s = +1$, then $s = -1$.
+    """
+    A, b = as_inexact(A), as_inexact(b)
+    if A.ndim != 2 or A.shape[1] != 1 or b.shape != A.shape[:1]:
+        raise ValueError(f"`A` must have shape (k, 1) and `b` shape (k,), got {A.shape} and {b.shape}.")
+    absA = jnp.abs(A)
+    rows = [(A + s * bound_slope * absA, b - absA[:, 0] * (bound_offset + s * bound_slope * shift)) for s in (1.0, -1.0)]
+    return jnp.concatenate([r[0] for r in rows]), jnp.concatenate([r[1] for r in rows])
+
+
 def control_bound_rows(
     u_max: Float[ArrayLike, " *m"],
     u_min: Float[ArrayLike, " *m"] | None = None,

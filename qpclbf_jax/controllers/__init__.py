@@ -15,6 +15,7 @@ from ._cl_qp_clbf_ch5 import CLDiscreteState as CLDiscreteState, SmootherCLQPCLB
 from ._fcl_qp_clbf import (
     FCLQPCLBF as FCLQPCLBF,
     FCLState as FCLState,
+    ParameterErrorBound as ParameterErrorBound,
     estimates_from_theta as estimates_from_theta,
     lyapunov_w as lyapunov_w,
     theorem7_rate as theorem7_rate,

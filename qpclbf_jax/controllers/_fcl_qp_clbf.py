@@ -26,6 +26,7 @@ from ..certificates import (
     ecbf_lie_derivatives,
     exponential_cbf_row,
     pwmnc,
+    robust_input_disturbance_rows,
 )
 from ..laws._filtered_cl import FilteredConcurrentLearning, FilterState
 from ..laws._history_stack import HistoryStack
@@ -68,8 +69,12 @@ def box_barriers(X, lower, upper):
 
 
 def virtual_input(clf, theta_hat, X, xi, x_d_n, basis, gain, u_max, slack_weight,
-                  barrier_lower, barrier_upper, barrier_gains, enforce_barriers: bool):
-    r"""Solve (5.39) for $v_{opt}$ (closed form, spec §6). Returns `(v, rho, status, V, h)`."""
+                  barrier_lower, barrier_upper, barrier_gains, enforce_barriers: bool, disturbance_bound=None):
+    r"""Solve (5.39) for $v_{opt}$ (closed form, spec §6). Returns `(v, rho, status, V, h)`.
+
+    `disturbance_bound` $\bar\beta \ge \lvert b\rvert\lVert\tilde\Theta\rVert$ (None: the thesis's rows) tightens the eZCBF rows
+    against $D(\tilde\Theta) = b\tilde\Theta^T\hat Y$ (`robust_input_disturbance_rows`), so (5.27)'s offset is covered.
+    """
     n = X.shape[0]
     V = clf.value(xi)
     psi0, psi1 = clf.rclf_row(xi)
@@ -88,6 +93,9 @@ def virtual_input(clf, theta_hat, X, xi, x_d_n, basis, gain, u_max, slack_weight
 
         h_derivs, Lg = ecbf_lie_derivatives(lambda Y: box_barriers(Y, barrier_lower, barrier_upper), f_b, g_b, X, n)
         A_h, b_h = exponential_cbf_row(h_derivs, Lg, barrier_gains)
+        if disturbance_bound is not None:  # |D| <= β̄ (|x_d^(n) + v| + ‖φ(X)‖) >= |b Θ̃ᵀŶ|
+            A_h, b_h = robust_input_disturbance_rows(A_h, b_h, disturbance_bound,
+                                                     disturbance_bound * jnp.linalg.norm(basis), x_d_n)
         cbf_lo, cbf_up, cbf_bad = _rows_to_interval(A_h, b_h)
     else:
         cbf_lo, cbf_up, cbf_bad = jnp.asarray(-jnp.inf, X.dtype), jnp.asarray(jnp.inf, X.dtype), jnp.asarray(False)
@@ -132,13 +140,13 @@ class _Ch5Outer(eqx.Module):
     barrier_gains: Float[Array, " n"]
     enforce_barriers: bool = eqx.field(static=True)
 
-    def solve(self, theta_hat, X, t):
-        """Steps 1–5 of spec §8: `(u, v, rho, status, V, h, xi, x_d_n, basis, gain)`."""
+    def solve(self, theta_hat, X, t, disturbance_bound=None):
+        """Steps 1–5 of spec §8: `(u, v, rho, status, V, h, xi, x_d_n, basis, gain)` (see `virtual_input`)."""
         xi, x_d_n = error_state(self.reference, t, X, self.model.order)
         basis, gain = self.model.regressor(X), self.model.gain_function(X)
         v, rho, status, V, h = virtual_input(self.clf, theta_hat, X, xi, x_d_n, basis, gain, self.u_max,
                                              self.slack_weight, self.barrier_lower, self.barrier_upper,
-                                             self.barrier_gains, self.enforce_barriers)
+                                             self.barrier_gains, self.enforce_barriers, disturbance_bound)
         u = (theta_hat[0] * (x_d_n + v) - jnp.dot(theta_hat[1:], basis)) / gain
         return u, v, rho, status, V, h, xi, x_d_n, basis, gain
 
@@ -192,6 +200,61 @@ def _check_outer(owner, model, clf, u_max, slack_weight, barrier_lower, barrier_
         raise ValueError(f"{owner}.theta0 must have shape ({p},) = (r + 1,), got {theta0.shape}.")
 
 
+class ParameterErrorBound(eqx.Module):
+    r"""A bound $\bar\beta(t) \ge \lvert b\rvert\lVert\tilde\Theta(t)\rVert$ for the robust eZCBF rows (beyond the thesis).
+
+    Two sources, the smaller one is used:
+
+    - a known prior box $\Theta \in [\underline\Theta, \overline\Theta]$ (physical ranges: $\Theta_1 = 1/b$, so
+      $\lvert b\rvert \le 1/\min(\lvert\underline\Theta_1\rvert, \lvert\overline\Theta_1\rvert)$), giving
+      $\lVert\tilde\Theta\rVert \le \lVert\max(\lvert\hat\Theta - \underline\Theta\rvert, \lvert\overline\Theta - \hat\Theta\rvert)\rVert$;
+    - the FCL stack itself (`use_stack`): its pairs satisfy $z_i = \Theta^TY_{f,i}$ exactly (5.31), so
+      $\delta_i = \hat\Theta^TY_{f,i} - z_i = \tilde\Theta^TY_{f,i}$ and $\lVert\tilde\Theta\rVert \le \lVert\delta\rVert/\sigma_{min}(Z)$
+      once $\sigma_{min}(Z) >$ `sigma_guard` (noise-free measurements; sensor noise breaks the identity).
+
+    Attributes:
+        theta_lower, theta_upper: The prior box on $\Theta$, shape `(p,)`; $\Theta_1$'s range must exclude 0.
+        use_stack: Also use the stack bound (static).
+        sigma_guard: Smallest $\sigma_{min}(Z)$ at which the stack bound is used.
+    """
+
+    theta_lower: Float[Array, " p"] = eqx.field(converter=as_float)
+    theta_upper: Float[Array, " p"] = eqx.field(converter=as_float)
+    use_stack: bool = eqx.field(static=True, default=True)
+    sigma_guard: Float[Array, ""] = eqx.field(converter=as_float, default=1e-2)
+
+    def __check_init__(self):
+        if self.theta_lower.ndim != 1 or self.theta_lower.shape != self.theta_upper.shape:
+            raise ValueError(f"ParameterErrorBound.theta_lower/theta_upper must be vectors of one shape, got "
+                             f"{self.theta_lower.shape} and {self.theta_upper.shape}.")
+        try:
+            lo, hi = jnp.asarray(self.theta_lower), jnp.asarray(self.theta_upper)
+            if not bool(jnp.all(hi >= lo)):
+                raise ValueError(f"ParameterErrorBound.theta_upper must be >= theta_lower, got {lo} and {hi}.")
+            if not float(lo[0]) * float(hi[0]) > 0:
+                raise ValueError(f"ParameterErrorBound: the range of Theta_1 = 1/b must exclude 0, got [{float(lo[0])}, {float(hi[0])}].")
+        except TypeError:  # traced
+            pass
+
+    def gain_bound(self) -> Float[Array, ""]:
+        r"""$\lvert b\rvert \le 1/\min\lvert\Theta_1\rvert$ over the box."""
+        return 1.0 / jnp.minimum(jnp.abs(self.theta_lower[0]), jnp.abs(self.theta_upper[0]))
+
+    def error_bound(self, theta_hat, stack: HistoryStack) -> Float[Array, ""]:
+        r"""$\lVert\tilde\Theta\rVert \le$ the smaller of the box bound and (with `use_stack`) the stack bound."""
+        box = jnp.linalg.norm(jnp.maximum(jnp.abs(theta_hat - self.theta_lower), jnp.abs(self.theta_upper - theta_hat)))
+        if not self.use_stack:
+            return box
+        sigma = stack.sigma_min()
+        delta = jnp.linalg.norm(stack.residuals(theta_hat))
+        from_stack = delta / jnp.where(sigma > self.sigma_guard, sigma, 1.0)
+        return jnp.where(sigma > self.sigma_guard, jnp.minimum(box, from_stack), box)
+
+    def __call__(self, theta_hat, stack: HistoryStack) -> Float[Array, ""]:
+        r"""$\bar\beta = \bar b\,\overline{\lVert\tilde\Theta\rVert}$."""
+        return self.gain_bound() * self.error_bound(theta_hat, stack)
+
+
 class FCLQPCLBF(AbstractController):
     r"""The exponential adaptive QP-CLBF (5.39) with the FCL law (5.35) (Theorem 7).
 
@@ -217,6 +280,8 @@ class FCLQPCLBF(AbstractController):
             (0, the default: every sample). A large vmapped sweep uses it to skip the $\sigma_{min}$
             trials on most samples; the predicate depends on $t$ only, so it stays a real
             `lax.cond` under `vmap`.
+        robust_margin: Optional `ParameterErrorBound`: the eZCBF rows are tightened by the bound on
+            $D(\tilde\Theta)$ it gives, so $h \ge 0$ holds despite (5.27) (beyond the thesis; None: the thesis's rows).
     """
 
     reference: AbstractReference
@@ -232,8 +297,12 @@ class FCLQPCLBF(AbstractController):
     enforce_barriers: bool = eqx.field(static=True, default=False)
     measurement_noise: AbstractDisturbance | None = None
     record_period: Float[Array, ""] = eqx.field(converter=as_float, default=0.0)
+    robust_margin: ParameterErrorBound | None = None
 
     def __check_init__(self):
+        if self.robust_margin is not None and self.robust_margin.theta_lower.shape != (self.law.num_parameters,):
+            raise ValueError(f"FCLQPCLBF.robust_margin's box must have shape ({self.law.num_parameters},), "
+                             f"got {self.robust_margin.theta_lower.shape}.")
         _check_gain_scalar("FCLQPCLBF", "record_period", self.record_period, positive=False)
         if isinstance(self.model, AbstractIsolatedPlant):
             r = jax.eval_shape(self.model.regressor, jnp.zeros((self.model.order,))).shape[0]
@@ -264,7 +333,8 @@ class FCLQPCLBF(AbstractController):
         """Steps 1–5 of spec §8, then the recording policy (5.37) on $(Y_f, z)$ at $t_k$."""
         X = self.measure(t, x)
         outer = self._outer()
-        u, v, rho, status, V, h, xi, *_ = outer.solve(continuous.theta_hat, X, t)
+        bound = None if self.robust_margin is None else self.robust_margin(continuous.theta_hat, discrete)
+        u, v, rho, status, V, h, xi, *_ = outer.solve(continuous.theta_hat, X, t, bound)
         Y_f = self.law.filtered_regressor(X, continuous.filters)
         period = self.record_period
         phase = t / jnp.where(period > 0, period, 1.0)

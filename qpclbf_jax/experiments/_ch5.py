@@ -18,6 +18,7 @@ from ..certificates import quadratic_clf
 from ..controllers._cl_qp_clbf_ch5 import SmootherCLQPCLBF
 from ..controllers._fcl_qp_clbf import (
     FCLQPCLBF,
+    ParameterErrorBound,
     estimates_from_theta,
     lyapunov_w,
     theorem7_rate,
@@ -76,6 +77,9 @@ CH5_FIELDS = {
     "noise_seed": Field("int", 0, nonnegative=True),
     "noise_period": Field("number", 1e-3, positive=True, doc="noise hold period (the control period)"),
     "record_period": Field("number", 0.0, nonnegative=True, doc="offer stack candidates every this many s (0: every sample)"),
+    "robust_theta_lower": Field("vector", [], doc="robust eZCBF (beyond the thesis): prior box on Theta = [1/b; a/b], lower corner (empty: off)"),
+    "robust_theta_upper": Field("vector", [], doc="robust eZCBF: upper corner of the prior box"),
+    "robust_use_stack": Field("bool", True, doc="robust eZCBF: also bound |Theta-tilde| by |delta|/sigma_min(Z) from the FCL stack"),
 }
 CL_FIELDS = {**{k: v for k, v in CH5_FIELDS.items() if k not in ("filter_constant", "record_period")},
              "smoother_dt": Field("number", 1e-3, positive=True, doc="smoother period when no control period is given (runners pass dt)"),
@@ -117,8 +121,20 @@ def _common(spec, model, reference, law_kwargs):
 
 def build_fcl(spec, model, reference):
     """`FCLQPCLBF` from a validated `[controller]` table."""
-    return FCLQPCLBF(**_common(spec, model, reference, {"filter_constant": spec["filter_constant"]}),
-                     record_period=spec["record_period"])
+    common = _common(spec, model, reference, {"filter_constant": spec["filter_constant"]})
+    margin = None
+    lower, upper = spec["robust_theta_lower"], spec["robust_theta_upper"]
+    if lower or upper:
+        p = common["law"].num_parameters
+        for name, value in (("robust_theta_lower", lower), ("robust_theta_upper", upper)):
+            if len(value) != p:
+                fail(f"controller.{name}", f"expected {p} numbers (the prior box on Theta = [1/b; a/b]), got {len(value)}")
+        if not all(hi >= lo for lo, hi in zip(lower, upper, strict=True)):
+            fail("controller.robust_theta_upper", f"expected >= robust_theta_lower = {lower}, got {upper}")
+        if not lower[0] * upper[0] > 0:
+            fail("controller.robust_theta_lower", f"the range of Theta_1 = 1/b must exclude 0, got [{lower[0]}, {upper[0]}]")
+        margin = ParameterErrorBound(jnp.asarray(lower), jnp.asarray(upper), use_stack=spec["robust_use_stack"])
+    return FCLQPCLBF(**common, record_period=spec["record_period"], robust_margin=margin)
 
 
 def build_cl(spec, model, reference):

@@ -12,7 +12,8 @@ A scenario file has these tables (unknown tables or fields are errors):
   the `metrics` to plot;
 - `[experiment]`: runner-specific settings (validated by the runner);
 - `[thesis]`: what the thesis reports, for the report; `[proposals]`: every value the thesis
-  leaves unstated, `key = "one-line reason"`.
+  leaves unstated, `key = "one-line reason"`; `[notes]` (optional): `key = "one paragraph"` per
+  finding that does not hold, its mechanism with the ablation numbers (shown in the report).
 
 Plant and controller types are registered by the chapter modules (see `_registry.py`).
 """
@@ -65,7 +66,7 @@ DISTURBANCE_TYPES = {
               "seed": Field("int", 0, nonnegative=True)},
 }
 TOP_LEVEL = {"scenario", "plant", "model", "controller", "variants", "reference", "simulation", "disturbance", "sweep",
-             "experiment", "proposals", "thesis"}
+             "experiment", "proposals", "thesis", "notes"}
 
 
 def _typed(where: str, table, registry: dict, default_type: str | None = None, extra=()):
@@ -170,6 +171,7 @@ class Scenario:
     proposals: dict[str, str]
     thesis: dict[str, Any] = field(default_factory=dict)
     source: str = ""
+    notes: dict[str, str] = field(default_factory=dict)
 
 
 def parse_scenario(data: dict, source: str = "<dict>") -> Scenario:
@@ -249,13 +251,16 @@ def parse_scenario(data: dict, source: str = "<dict>") -> Scenario:
     experiment = data.get("experiment", {})
     if not isinstance(experiment, dict):
         fail("experiment", "expected a table")
+    notes = data.get("notes", {})
+    if not isinstance(notes, dict) or not all(isinstance(v, str) for v in notes.values()):
+        fail("notes", "expected a table of strings (one paragraph per finding: its mechanism and ablation numbers)")
     return Scenario(
         name=head["name"], title=head["title"] or head["name"], figure=head["figure"], runner=head["runner"],
         description=head["description"], plant=plant, model=model, variants=variants,
         reference=_typed("reference", data.get("reference", {}), REFERENCE_TYPES, default_type="sinusoid"),
         simulation=_simulation("simulation", data.get("simulation", {}), plant_type.state_dim),
         disturbances=disturbances, sweep=sweep, experiment=experiment, proposals=dict(proposals), thesis=thesis,
-        source=source,
+        source=source, notes=dict(notes),
     )
 
 
