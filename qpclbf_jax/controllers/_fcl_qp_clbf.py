@@ -73,7 +73,8 @@ def virtual_input(clf, theta_hat, X, xi, x_d_n, basis, gain, u_max, slack_weight
     r"""Solve (5.39) for $v_{opt}$ (closed form, spec §6). Returns `(v, rho, status, V, h)`.
 
     `disturbance_bound` $\bar\beta \ge \lvert b\rvert\lVert\tilde\Theta\rVert$ (None: the thesis's rows) tightens the eZCBF rows
-    against $D(\tilde\Theta) = b\tilde\Theta^T\hat Y$ (`robust_input_disturbance_rows`), so (5.27)'s offset is covered.
+    against $D(\tilde\Theta) = b\tilde\Theta^T\hat Y$ (`robust_input_disturbance_rows`), so (5.27)'s offset is covered;
+    where $\bar\beta = \infty$ (no bound yet) or the tightened rows admit no $v$, the thesis's rows are kept.
     """
     n = X.shape[0]
     V = clf.value(xi)
@@ -93,10 +94,14 @@ def virtual_input(clf, theta_hat, X, xi, x_d_n, basis, gain, u_max, slack_weight
 
         h_derivs, Lg = ecbf_lie_derivatives(lambda Y: box_barriers(Y, barrier_lower, barrier_upper), f_b, g_b, X, n)
         A_h, b_h = exponential_cbf_row(h_derivs, Lg, barrier_gains)
-        if disturbance_bound is not None:  # |D| <= β̄ (|x_d^(n) + v| + ‖φ(X)‖) >= |b Θ̃ᵀŶ|
-            A_h, b_h = robust_input_disturbance_rows(A_h, b_h, disturbance_bound,
-                                                     disturbance_bound * jnp.linalg.norm(basis), x_d_n)
         cbf_lo, cbf_up, cbf_bad = _rows_to_interval(A_h, b_h)
+        if disturbance_bound is not None:  # |D| <= β̄ (|x_d^(n) + v| + ‖φ(X)‖) >= |b Θ̃ᵀŶ|
+            beta = jnp.where(jnp.isfinite(disturbance_bound), disturbance_bound, 0.0)
+            A_r, b_r = robust_input_disturbance_rows(A_h, b_h, beta, beta * jnp.linalg.norm(basis), x_d_n)
+            r_lo, r_up, r_bad = _rows_to_interval(A_r, b_r)
+            # Where no bound is known yet (β̄ = inf) or the tightened rows admit no v, the thesis's rows are used.
+            use = jnp.isfinite(disturbance_bound) & ~r_bad & (r_lo <= r_up)
+            cbf_lo, cbf_up, cbf_bad = jnp.where(use, r_lo, cbf_lo), jnp.where(use, r_up, cbf_up), jnp.where(use, r_bad, cbf_bad)
     else:
         cbf_lo, cbf_up, cbf_bad = jnp.asarray(-jnp.inf, X.dtype), jnp.asarray(jnp.inf, X.dtype), jnp.asarray(False)
     # Control bounds win when the barrier interval misses them (spec §11 #14).
@@ -203,27 +208,34 @@ def _check_outer(owner, model, clf, u_max, slack_weight, barrier_lower, barrier_
 class ParameterErrorBound(eqx.Module):
     r"""A bound $\bar\beta(t) \ge \lvert b\rvert\lVert\tilde\Theta(t)\rVert$ for the robust eZCBF rows (beyond the thesis).
 
-    Two sources, the smaller one is used:
+    Two sources, the smaller one is used (`inf` where neither is available):
 
-    - a known prior box $\Theta \in [\underline\Theta, \overline\Theta]$ (physical ranges: $\Theta_1 = 1/b$, so
-      $\lvert b\rvert \le 1/\min(\lvert\underline\Theta_1\rvert, \lvert\overline\Theta_1\rvert)$), giving
-      $\lVert\tilde\Theta\rVert \le \lVert\max(\lvert\hat\Theta - \underline\Theta\rvert, \lvert\overline\Theta - \hat\Theta\rvert)\rVert$;
     - the FCL stack itself (`use_stack`): its pairs satisfy $z_i = \Theta^TY_{f,i}$ exactly (5.31), so
-      $\delta_i = \hat\Theta^TY_{f,i} - z_i = \tilde\Theta^TY_{f,i}$ and $\lVert\tilde\Theta\rVert \le \lVert\delta\rVert/\sigma_{min}(Z)$
-      once $\sigma_{min}(Z) >$ `sigma_guard` (noise-free measurements; sensor noise breaks the identity).
+      $\delta_i = \hat\Theta^TY_{f,i} - z_i = \tilde\Theta^TY_{f,i}$ and $e := \lVert\delta\rVert/\sigma_{min}(Z) \ge \lVert\tilde\Theta\rVert$
+      once $\sigma_{min}(Z) >$ `sigma_guard`; and since $\Theta_1 = 1/b$, $\lvert b\rvert \le 1/(\lvert\hat\Theta_1\rvert - e)$
+      when $\lvert\hat\Theta_1\rvert > e$. Noise-free measurements (sensor noise breaks the identity).
+    - an optional known prior box $\Theta \in [\underline\Theta, \overline\Theta]$ ($\Theta_1$'s range excluding 0):
+      $\lVert\tilde\Theta\rVert \le \lVert\max(\lvert\hat\Theta - \underline\Theta\rvert, \lvert\overline\Theta - \hat\Theta\rvert)\rVert$,
+      $\lvert b\rvert \le 1/\min(\lvert\underline\Theta_1\rvert, \lvert\overline\Theta_1\rvert)$.
 
     Attributes:
-        theta_lower, theta_upper: The prior box on $\Theta$, shape `(p,)`; $\Theta_1$'s range must exclude 0.
-        use_stack: Also use the stack bound (static).
+        theta_lower, theta_upper: The prior box on $\Theta$, shape `(p,)`, or None (no prior).
+        use_stack: Use the stack bound (static).
         sigma_guard: Smallest $\sigma_{min}(Z)$ at which the stack bound is used.
     """
 
-    theta_lower: Float[Array, " p"] = eqx.field(converter=as_float)
-    theta_upper: Float[Array, " p"] = eqx.field(converter=as_float)
+    theta_lower: Float[Array, " p"] | None = eqx.field(converter=lambda v: None if v is None else as_float(v), default=None)
+    theta_upper: Float[Array, " p"] | None = eqx.field(converter=lambda v: None if v is None else as_float(v), default=None)
     use_stack: bool = eqx.field(static=True, default=True)
     sigma_guard: Float[Array, ""] = eqx.field(converter=as_float, default=1e-2)
 
     def __check_init__(self):
+        if (self.theta_lower is None) != (self.theta_upper is None):
+            raise ValueError("ParameterErrorBound.theta_lower and theta_upper must be given together (or both None).")
+        if self.theta_lower is None:
+            if not self.use_stack:
+                raise ValueError("ParameterErrorBound needs a prior box or use_stack=True.")
+            return
         if self.theta_lower.ndim != 1 or self.theta_lower.shape != self.theta_upper.shape:
             raise ValueError(f"ParameterErrorBound.theta_lower/theta_upper must be vectors of one shape, got "
                              f"{self.theta_lower.shape} and {self.theta_upper.shape}.")
@@ -236,23 +248,33 @@ class ParameterErrorBound(eqx.Module):
         except TypeError:  # traced
             pass
 
-    def gain_bound(self) -> Float[Array, ""]:
-        r"""$\lvert b\rvert \le 1/\min\lvert\Theta_1\rvert$ over the box."""
-        return 1.0 / jnp.minimum(jnp.abs(self.theta_lower[0]), jnp.abs(self.theta_upper[0]))
+    def _box(self, theta_hat):
+        if self.theta_lower is None:
+            inf = jnp.asarray(jnp.inf, theta_hat.dtype)
+            return inf, inf
+        err = jnp.linalg.norm(jnp.maximum(jnp.abs(theta_hat - self.theta_lower), jnp.abs(self.theta_upper - theta_hat)))
+        return err, 1.0 / jnp.minimum(jnp.abs(self.theta_lower[0]), jnp.abs(self.theta_upper[0]))
+
+    def _stack(self, theta_hat, stack: HistoryStack):
+        inf = jnp.asarray(jnp.inf, theta_hat.dtype)
+        if not self.use_stack:
+            return inf, inf
+        sigma = stack.sigma_min()
+        ok = sigma > self.sigma_guard
+        err = jnp.where(ok, jnp.linalg.norm(stack.residuals(theta_hat)) / jnp.where(ok, sigma, 1.0), inf)
+        margin = jnp.abs(theta_hat[0]) - err
+        gain = jnp.where(ok & (margin > 0), 1.0 / jnp.where(margin > 0, margin, 1.0), inf)
+        return err, gain
 
     def error_bound(self, theta_hat, stack: HistoryStack) -> Float[Array, ""]:
-        r"""$\lVert\tilde\Theta\rVert \le$ the smaller of the box bound and (with `use_stack`) the stack bound."""
-        box = jnp.linalg.norm(jnp.maximum(jnp.abs(theta_hat - self.theta_lower), jnp.abs(self.theta_upper - theta_hat)))
-        if not self.use_stack:
-            return box
-        sigma = stack.sigma_min()
-        delta = jnp.linalg.norm(stack.residuals(theta_hat))
-        from_stack = delta / jnp.where(sigma > self.sigma_guard, sigma, 1.0)
-        return jnp.where(sigma > self.sigma_guard, jnp.minimum(box, from_stack), box)
+        r"""$\lVert\tilde\Theta\rVert \le$ the smaller of the box and stack bounds (`inf` if neither applies)."""
+        return jnp.minimum(self._box(theta_hat)[0], self._stack(theta_hat, stack)[0])
 
     def __call__(self, theta_hat, stack: HistoryStack) -> Float[Array, ""]:
-        r"""$\bar\beta = \bar b\,\overline{\lVert\tilde\Theta\rVert}$."""
-        return self.gain_bound() * self.error_bound(theta_hat, stack)
+        r"""$\bar\beta = \bar b\,\overline{\lVert\tilde\Theta\rVert}$ (`inf` when unknown)."""
+        (e_box, b_box), (e_stack, b_stack) = self._box(theta_hat), self._stack(theta_hat, stack)
+        beta = jnp.minimum(b_box, b_stack) * jnp.minimum(e_box, e_stack)
+        return jnp.where(jnp.isfinite(beta), beta, jnp.inf)
 
 
 class FCLQPCLBF(AbstractController):
@@ -300,7 +322,8 @@ class FCLQPCLBF(AbstractController):
     robust_margin: ParameterErrorBound | None = None
 
     def __check_init__(self):
-        if self.robust_margin is not None and self.robust_margin.theta_lower.shape != (self.law.num_parameters,):
+        if (self.robust_margin is not None and self.robust_margin.theta_lower is not None
+                and self.robust_margin.theta_lower.shape != (self.law.num_parameters,)):
             raise ValueError(f"FCLQPCLBF.robust_margin's box must have shape ({self.law.num_parameters},), "
                              f"got {self.robust_margin.theta_lower.shape}.")
         _check_gain_scalar("FCLQPCLBF", "record_period", self.record_period, positive=False)

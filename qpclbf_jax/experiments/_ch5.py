@@ -77,7 +77,8 @@ CH5_FIELDS = {
     "noise_seed": Field("int", 0, nonnegative=True),
     "noise_period": Field("number", 1e-3, positive=True, doc="noise hold period (the control period)"),
     "record_period": Field("number", 0.0, nonnegative=True, doc="offer stack candidates every this many s (0: every sample)"),
-    "robust_theta_lower": Field("vector", [], doc="robust eZCBF (beyond the thesis): prior box on Theta = [1/b; a/b], lower corner (empty: off)"),
+    "robust_ezcbf": Field("bool", False, doc="beyond the thesis: tighten the eZCBF rows by a bound on D(Theta-tilde) (5.27)"),
+    "robust_theta_lower": Field("vector", [], doc="robust eZCBF: optional prior box on Theta = [1/b; a/b], lower corner (empty: off)"),
     "robust_theta_upper": Field("vector", [], doc="robust eZCBF: upper corner of the prior box"),
     "robust_use_stack": Field("bool", True, doc="robust eZCBF: also bound |Theta-tilde| by |delta|/sigma_min(Z) from the FCL stack"),
 }
@@ -124,7 +125,9 @@ def build_fcl(spec, model, reference):
     common = _common(spec, model, reference, {"filter_constant": spec["filter_constant"]})
     margin = None
     lower, upper = spec["robust_theta_lower"], spec["robust_theta_upper"]
-    if lower or upper:
+    if spec["robust_ezcbf"] and not (lower or upper):
+        margin = ParameterErrorBound(use_stack=True)
+    elif lower or upper:
         p = common["law"].num_parameters
         for name, value in (("robust_theta_lower", lower), ("robust_theta_upper", upper)):
             if len(value) != p:
@@ -134,6 +137,8 @@ def build_fcl(spec, model, reference):
         if not lower[0] * upper[0] > 0:
             fail("controller.robust_theta_lower", f"the range of Theta_1 = 1/b must exclude 0, got [{lower[0]}, {upper[0]}]")
         margin = ParameterErrorBound(jnp.asarray(lower), jnp.asarray(upper), use_stack=spec["robust_use_stack"])
+        if not spec["robust_ezcbf"]:
+            fail("controller.robust_ezcbf", "must be true when a prior box (robust_theta_lower/upper) is given")
     return FCLQPCLBF(**common, record_period=spec["record_period"], robust_margin=margin)
 
 
@@ -411,8 +416,11 @@ def _case_claims(thesis_time, barriers: bool, exact_params: bool):
                                   f"fitted rate {r['log_W_rate']:.3g} 1/s after full rank at {r['time_full_rank']:.3g} s; beta = {r['beta_theorem7_final_stack']:.3g}"))
             else:
                 mh = min(r["min_h"]) if r["min_h"] else float("nan")
+                v = scenario.variants[0]
+                approached = mh < 0.1 * (v["barrier_upper"] - v["barrier_lower"]) / 2  # else the barrier was never tested
                 out.append(_claim(f"'{label}': h1, h2 >= -1e-6 at every sample (forward invariance, §5.6; {r['control']} control)",
-                                  mh >= -1e-6, f"min h1, h2 = {np.round(r['min_h'], 6).tolist()} (at t = {r['time_min_h']:.3g} s); "
+                                  (mh >= -1e-6) if approached else None,
+                                  ("" if approached else "the barrier was never approached (min h >= 10 % of the half-width); ") + f"min h1, h2 = {np.round(r['min_h'], 6).tolist()} (at t = {r['time_min_h']:.3g} s); "
                                   f"relaxed-QP fraction {float(r['relaxed_fraction']):.3g}"))
             out.append(_claim(f"'{label}': Remark 34 (non-normative spec value): the input bound never binds, max|u| < u_max",
                               r["max_abs_u"] < scenario.variants[0]["u_max"], f"max|u| = {r['max_abs_u']:.3g} N"))
