@@ -20,8 +20,9 @@ evaluation, as the proof requires. The acceleration at a recorded point comes fr
   - `"midpoint"`: $\Phi(\tfrac12(x_{k-1} + x_k))$, also $O(\Delta t^2)$;
   - `"backward"`: $\Phi(x_{k-1})$, the literal one-sample pairing, off by $\tfrac{\Delta t}2\,\theta^T\dot\Phi$ ($O(\Delta t)$).
 
-  All three are causal (both ends are known at $t_k$). At the nominal E2.2 cell the stored stack's
-  least-squares residual is 1.3e-5 with `"backward"` and below 1e-8 with the $O(\Delta t^2)$ pairings; or
+  All three are causal (both ends are known at $t_k$). At the nominal E2.2 cell the final stack's
+  least-squares RMS residual is 8.7e-6 with `"backward"`, 8.7e-9 with `"midpoint"` and 1.6e-9 with
+  `"interval"` (θ_ls = [1.00038, −0.99899], [1.0000001, −0.9999999], [1.0000002, −0.9999998]); or
 - `"smoother"`: the optimal fixed-point Kalman smoother of `estimators` ($L$ samples of delay;
   one pending point at a time), the thesis's "fixed-point smoother".
 """
