@@ -144,3 +144,16 @@ def test_a_quick_claim_with_no_event_is_not_tested():
     e24_no_push = dataclasses.replace(e24, disturbances=[{**d, "start": 100.0} for d in e24.disturbances])
     claims = _REGISTRY["e2.4-dbeta-grid"](e24_no_push, {"axes": {"disturbance.0.magnitude": [3.0]}, "results": {}})
     assert claims and all(claim_verdict(c) == "not tested" for c in claims)
+
+
+def test_notes_table_is_validated_and_reaches_the_report(tmp_path):
+    from qpclbf_jax.experiments._reproduce import _experiment_section
+
+    data = _base()
+    data["notes"] = {"claim_x": 3}
+    with pytest.raises(ValueError, match="notes"):
+        parse_scenario(data)
+    data["notes"] = {"claim_x": "NOT held because of the mechanism, ablation 1.0 vs 2.0"}
+    scenario = parse_scenario(data)
+    lines = _experiment_section(scenario.name, scenario, {"table": "t", "figures": []}, None, 1.0, tmp_path)
+    assert any("claim_x" in line and "ablation 1.0 vs 2.0" in line for line in lines)
