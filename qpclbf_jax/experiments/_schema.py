@@ -13,7 +13,8 @@ A scenario file has these tables (unknown tables or fields are errors):
 - `[experiment]`: runner-specific settings, validated against the runner's table in `EXPERIMENT_FIELDS`
   (unknown keys, types, ranges, required fields) before anything runs;
 - `[thesis]`: what the thesis reports, for the report; `[proposals]`: every value the thesis
-  leaves unstated, `key = "one-line reason"`.
+  leaves unstated, `key = "one-line reason"`; `[notes]` (optional): `key = "one paragraph"` per
+  finding that does not hold, its mechanism with the ablation numbers (shown in the report).
 
 Plant and controller types are registered by the chapter modules (see `_registry.py`).
 """
@@ -101,7 +102,7 @@ DISTURBANCE_TYPES = {
               "seed": Field("int", 0, nonnegative=True)},
 }
 TOP_LEVEL = {"scenario", "plant", "model", "controller", "variants", "reference", "simulation", "disturbance", "sweep",
-             "experiment", "proposals", "thesis"}
+             "experiment", "proposals", "thesis", "notes"}
 
 
 def _typed(where: str, table, registry: dict, default_type: str | None = None, extra=()):
@@ -222,6 +223,7 @@ class Scenario:
     proposals: dict[str, str]
     thesis: dict[str, Any] = field(default_factory=dict)
     source: str = ""
+    notes: dict[str, str] = field(default_factory=dict)
 
 
 def parse_scenario(data: dict, source: str = "<dict>") -> Scenario:
@@ -298,6 +300,9 @@ def parse_scenario(data: dict, source: str = "<dict>") -> Scenario:
     thesis = data.get("thesis", {})
     if not isinstance(thesis, dict):
         fail("thesis", "expected a table")
+    notes = data.get("notes", {})
+    if not isinstance(notes, dict) or not all(isinstance(v, str) for v in notes.values()):
+        fail("notes", "expected a table of strings (one paragraph per finding: its mechanism and ablation numbers)")
     experiment = _experiment("experiment", data.get("experiment", {}), head["runner"])
     true_plant = plant_type.build(plant)  # plain arrays, nothing compiled: its sizes and `lost` defaults
     simulation = _simulation("simulation", data.get("simulation", {}), plant_type.state_dim, true_plant)
@@ -311,7 +316,7 @@ def parse_scenario(data: dict, source: str = "<dict>") -> Scenario:
         name=head["name"], title=head["title"] or head["name"], figure=head["figure"], runner=head["runner"],
         description=head["description"], plant=plant, model=model, variants=variants, reference=reference,
         simulation=simulation, disturbances=disturbances, sweep=sweep, experiment=experiment, proposals=dict(proposals),
-        thesis=thesis, source=source,
+        thesis=thesis, source=source, notes=dict(notes),
     )
 
 
