@@ -7,30 +7,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-
-class AbstractPlant(eqx.Module):
-    r"""A continuous-time plant $\dot x = F(t, x, u, d)$.
-
-    Every physical parameter is a traced array leaf, so a batch of uncertain plants is one
-    `jax.vmap` over a plant PyTree, and gradients with respect to parameters exist.
-
-    `d` is the generalised disturbance (a push, a sinusoid, noise) entering the plant; its
-    dimension is `disturbance_dim`.
-    """
-
-    state_dim: ClassVar[int]
-    input_dim: ClassVar[int]
-    disturbance_dim: ClassVar[int]
-
-    @abc.abstractmethod
-    def vector_field(
-        self,
-        t: Float[Array, ""],
-        x: Float[Array, " n"],
-        u: Float[Array, " m"],
-        d: Float[Array, " d"],
-    ) -> Float[Array, " n"]:
-        """Time derivative of the state."""
+from .._interfaces import AbstractPlant as AbstractPlant
 
 
 class AbstractSecondOrderPlant(AbstractPlant):

@@ -9,8 +9,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, PyTree
 
 from .._compile import filter_jit
-from ..controllers._base import AbstractController, Diagnostics
-from ..plants._base import AbstractPlant
+from .._interfaces import AbstractController, AbstractPlant, Diagnostics
 from ..qp import QPStatus
 from ._metrics import Metrics, MetricsAccumulator
 from ._signals import AbstractDisturbance, NoDisturbance
