@@ -1,5 +1,13 @@
 """Certificates: CARE, (robust) CLFs, CBF rows and the pointwise min-norm control."""
 
+from ._barriers import (
+    AbstractLyapunov as AbstractLyapunov,
+    Barrier as Barrier,
+    Lyapunov as Lyapunov,
+    TrackingCLF as TrackingCLF,
+    cubic_class_k as cubic_class_k,
+    linear_class_k as linear_class_k,
+)
 from ._cbf import (
     control_bound_rows as control_bound_rows,
     ecbf_gains_from_poles as ecbf_gains_from_poles,
@@ -31,6 +39,12 @@ from ._riccati import (
 
 __all__ = [
     "AbstractCLF",
+    "AbstractLyapunov",
+    "Barrier",
+    "Lyapunov",
+    "TrackingCLF",
+    "cubic_class_k",
+    "linear_class_k",
     "QuadraticCLF",
     "RESCLF",
     "care_integrator_chain",

@@ -22,6 +22,16 @@ from ._fcl_qp_clbf import (
 )
 from ._qp_arclbf import QPARCLBF as QPARCLBF
 from ._qp_arclf import QPARCLF as QPARCLF, cl_lyapunov as cl_lyapunov
+from ._presets import ARCLFLayer as ARCLFLayer, FCLLayer as FCLLayer, fcl_qp_clbf as fcl_qp_clbf, qp_arclf as qp_arclf, qp_clf as qp_clf
 from ._qp_clbf_fl import QPCLBFFL as QPCLBFFL, linearising_coordinates as linearising_coordinates
+from ._qp_controller import (
+    AbstractLayer as AbstractLayer,
+    AbstractNominal as AbstractNominal,
+    ChainFeedforward as ChainFeedforward,
+    ChainInputWeight as ChainInputWeight,
+    ConcurrentLearning as ConcurrentLearning,
+    NominalFunction as NominalFunction,
+    QPController as QPController,
+)
 from ._qp_irclf import QPIRCLF as QPIRCLF, ActiveSpaceState as ActiveSpaceState, error_state_clf as error_state_clf
 from ._qp_rclf_ch3 import QPRCLF as QPRCLF, AdaptiveQPRCLF as AdaptiveQPRCLF

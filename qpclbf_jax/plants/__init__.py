@@ -1,6 +1,11 @@
 """Plants of the thesis: each one a pure `equinox.Module` with traced parameters."""
 
 from ._base import AbstractPlant as AbstractPlant, AbstractSecondOrderPlant as AbstractSecondOrderPlant
+from ._control_affine import (
+    ControlAffinePlant as ControlAffinePlant,
+    control_affine_view as control_affine_view,
+    euler_lagrange as euler_lagrange,
+)
 from ._crane import OverheadCrane as OverheadCrane
 from ._flexible_joint import (
     AbstractSeriesElasticChain as AbstractSeriesElasticChain,
