@@ -193,15 +193,16 @@ def test_concurrent_learning_targets_are_consistent_with_the_true_parameters():
     )
     clf = Lyapunov(lambda t, x, p: (x[0] - p) ** 2, rate=0.5, params=V_DES)
     layer = ConcurrentLearning(theta0=model.theta, eta_a=0.0, eta_b=1e-3, rows=(0,), capacity=6, record_threshold=1e-8)
-    ctrl = QPController(model=model, clfs=(clf,), slack_weights=1.0, nominal=NominalFunction(lambda t, x, p: jnp.zeros(1)),
-                        u_max=0.6 * MASS * 9.81, layers=(layer,))
+    ctrl = QPController(model=model, clfs=(clf,), slack_weights=100.0, input_weight=jnp.array([MASS**-2]),
+                        nominal=NominalFunction(lambda t, x, p: jnp.zeros(1)), u_max=0.6 * MASS * 9.81, layers=(layer,))
     tr = simulate(plant, ctrl, jnp.array([10.0, V_LEAD, 500.0]), t_final=4.0, dt=0.01)
     stack = tr.final_controller_state[1][0].stack
     theta_true = jnp.array([0.1, 5.0, 0.25])
     residuals = jnp.where(stack.mask[:, None], stack.residuals(theta_true), 0.0)
     assert int(stack.count) >= 3
-    # midpoint pairing under ZOH: O(dt^2) per target (backward pairing leaves O(dt) = 1e-3 m/s^2 here)
-    assert float(jnp.max(jnp.abs(residuals))) < 1e-5, float(jnp.max(jnp.abs(residuals)))
+    assert float(tr.xs[-1, 0]) > 17.0  # accelerating: the pairing matters
+    # midpoint pairing under ZOH: O(dt^2) per target, 1.6e-8 m/s^2 here (the backward pairing leaves 1.1e-4)
+    assert float(jnp.max(jnp.abs(residuals))) < 1e-6, float(jnp.max(jnp.abs(residuals)))
 
 
 def test_gains_are_traced_leaves_no_recompile():
