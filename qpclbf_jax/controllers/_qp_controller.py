@@ -50,15 +50,23 @@ class AbstractNominal(eqx.Module):
 
 
 class NominalFunction(AbstractNominal):
-    r"""A user nominal controller $u_{nom}(t, x, p)$ (safety-filter mode); `params` are traced."""
+    r"""A user nominal controller $u_{nom}(t, x, p)$ (safety-filter mode); `params` are traced.
+
+    Attributes:
+        fn: `fn(t, x, params)`, or `fn(t, x, params, model)` with `with_model=True` (a nominal law
+            that uses the adapted model, e.g. the estimated mass).
+        params: Traced parameters of the nominal law (gains).
+        with_model: Pass the (adapted) model as a fourth argument (static).
+    """
 
     fn: Callable
     params: PyTree = None
+    with_model: bool = eqx.field(static=True, default=False)
 
     def __call__(self, t, x, model):
         """$u_{nom}(t, x, p)$."""
-        del model
-        return jnp.atleast_1d(jnp.asarray(self.fn(t, x, self.params), x.dtype))
+        out = self.fn(t, x, self.params, model) if self.with_model else self.fn(t, x, self.params)
+        return jnp.atleast_1d(jnp.asarray(out, x.dtype))
 
 
 class ChainFeedforward(AbstractNominal):
