@@ -73,11 +73,11 @@ class ACCConfig(CBFConfig):
         return GAIN * h
 
 
-cbf = CBF.from_config(ACCConfig())
+config = ACCConfig()
+cbf = CBF.from_config(config)
 
 
 def cbfpy_closed_loop(z0, t_final, dt):
-    config = ACCConfig()
     field = lambda z, u: config.f(z) + config.g(z) @ u
 
     def step(z, _):
