@@ -103,8 +103,12 @@ controller = QPController(model=plant, barriers=(barrier,), nominal=NominalFunct
                           u_min=U_MIN, u_max=U_MAX)
 
 
-def ours_closed_loop(z0, t_final, dt):
-    tr = simulate(plant, controller, z0, t_final=t_final, dt=dt)
+controller_active_set = QPController(model=plant, barriers=(barrier,), nominal=controller.nominal, u_min=U_MIN, u_max=U_MAX,
+                                     solver="active_set")
+
+
+def ours_closed_loop(z0, t_final, dt, ctrl=controller):
+    tr = simulate(plant, ctrl, z0, t_final=t_final, dt=dt)
     return tr.xs, tr.us
 
 
@@ -114,20 +118,22 @@ def main():
     parser.add_argument("--out", default=str(pathlib.Path(__file__).parent / "results" / "cbfpy.json"))
     args = parser.parse_args()
     t_final, dt = (10.0, 0.01) if args.quick else (20.0, 0.01)
-    batch = 64 if args.quick else 512
-    rounds = 3 if args.quick else 7
+    batch = 64 if args.quick else 256
+    rounds = 3 if args.quick else 5
 
     # Agreement along one trajectory (the leader is slower: the barrier becomes active).
     z0 = jnp.array([22.0, 14.0, 60.0])
     xs, us = jax.jit(ours_closed_loop, static_argnums=(1, 2))(z0, t_final, dt)
     u_cbfpy_on_ours = jax.jit(jax.vmap(lambda z: cbf.safety_filter(z, nominal(z))))(xs)
     zs, us_cbfpy = jax.jit(cbfpy_closed_loop, static_argnums=(1, 2))(z0, t_final, dt)
+    _, us_active = jax.jit(lambda z: ours_closed_loop(z, t_final, dt, controller_active_set))(z0)
     h = jax.vmap(barrier.value)(xs)
     active = jnp.abs(us[:, 0] - jax.vmap(nominal)(xs)[:, 0]) > 1e-6
     agreement = {
         "max_abs_du_on_our_states_N": float(jnp.max(jnp.abs(us - u_cbfpy_on_ours))),
         "max_abs_du_closed_loops_N": float(jnp.max(jnp.abs(us - us_cbfpy))),
         "max_abs_dx_closed_loops": float(jnp.max(jnp.abs(xs - zs))),
+        "max_abs_du_active_set_vs_closed_form_N": float(jnp.max(jnp.abs(us_active - us))),
         "samples": int(xs.shape[0]),
         "samples_with_filter_active": int(jnp.sum(active)),
         "min_h_m": float(jnp.min(h)),
@@ -142,6 +148,7 @@ def main():
     fns = {
         "qpclbf_jax": qpclbf_jax.jit(jax.vmap(lambda z: ours_closed_loop(z, t_final, dt)[1])),
         "cbfpy": jax.jit(jax.vmap(lambda z: cbfpy_closed_loop(z, t_final, dt)[1])),
+        "qpclbf_jax_active_set": qpclbf_jax.jit(jax.vmap(lambda z: ours_closed_loop(z, t_final, dt, controller_active_set)[1])),
     }
     compile_s, best, per_round = timed_side_by_side(fns, (z0s,), rounds=rounds, rotate=True)
     ratio = paired_ratio(per_round, "cbfpy", "qpclbf_jax")
@@ -150,7 +157,11 @@ def main():
         "batch": batch, "t_final_s": t_final, "dt_s": dt, "rounds": rounds, "compile_s": compile_s, "best_run_s": best,
         "member_steps_per_s": {k: steps / v for k, v in best.items()},
         "ratio_cbfpy_over_qpclbf_jax_median_paired": ratio,
+        "ratio_cbfpy_over_qpclbf_jax_active_set_median_paired": paired_ratio(per_round, "cbfpy", "qpclbf_jax_active_set"),
         "ratio_by_round": [r["cbfpy"] / r["qpclbf_jax"] for r in per_round],
+        "paths": ("qpclbf_jax: solver='auto', one input -> the closed form of the core (clip to the interval); "
+                  "qpclbf_jax_active_set: the same QP through the exact active-set solver ActiveSetQP; "
+                  "cbfpy: qpax interior point, hard QP, solver_tol 1e-10"),
     }
     print(json.dumps(timing, indent=1))
     result = {

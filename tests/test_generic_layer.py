@@ -134,6 +134,7 @@ def test_safety_filter_equals_the_analytic_one_constraint_solution():
     expected = jax.vmap(analytic)(xs)
     for solver in ("auto", "active_set"):
         ctrl = QPController(model=SINGLE_INTEGRATOR, barriers=(DISC,), nominal=NOMINAL, solver=solver)
+        assert ctrl._path() == {"auto": "halfspace", "active_set": "active_set"}[solver]
         us = eqx.filter_jit(jax.vmap(lambda x, c: c.sample(jnp.zeros(()), x, (), ())[0], (0, None)))(xs, ctrl)
         np.testing.assert_allclose(us, expected, atol=1e-10)
         assert np.any(np.abs(us - jax.vmap(lambda x: NOMINAL(0.0, x, None))(xs)).max(axis=1) > 1e-3)  # the filter acts

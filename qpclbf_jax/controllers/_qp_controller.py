@@ -248,8 +248,9 @@ class QPController(AbstractController):
         input_weight: $R \succ 0$: a vector (diagonal) of shape `(m,)`, a matrix `(m, m)`, or a state-dependent
             `ChainInputWeight` (any `(x, model) -> (m, m)` Module); default the identity.
         slack_weights: $l_i > 0$, one per CLF; `inf` is allowed on the scalar path (the $l\to\infty$ limit).
-        u_min: Lower input bound(s) (`-inf` for none); default $-u_{max}$.
-        u_max: Upper input bound(s) (`inf` for none).
+        u_min: Lower input bound(s) (`-inf` entries for none); default $-u_{max}$.
+        u_max: Upper input bound(s) (`inf` entries for none); `None` (with `u_min=None`) means no bound rows at all
+            (a static choice: the one-barrier safety filter then takes the closed-form half-space path).
         input_polytope: Optional `(A_u, b_u)` with $A_uu \le b_u$.
         layers: Composable layers (estimators, adapted gains), applied in order.
         solver: `"auto"`, `"active_set"`, or an `AbstractQPSolver` (static choice).
@@ -261,7 +262,7 @@ class QPController(AbstractController):
     nominal: AbstractNominal | None = None
     input_weight: Float[Array, " m"] | eqx.Module | None = None
     slack_weights: Float[Array, " c"] = eqx.field(converter=lambda a: jnp.atleast_1d(as_float(a)), default=())
-    u_max: Float[Array, " m"] = eqx.field(converter=lambda a: jnp.atleast_1d(as_float(a)), default=float("inf"))
+    u_max: Float[Array, " m"] | None = eqx.field(converter=lambda a: None if a is None else jnp.atleast_1d(as_float(a)), default=None)
     u_min: Float[Array, " m"] | None = None
     input_polytope: tuple[Float[Array, "q m"], Float[Array, " q"]] | None = None
     layers: tuple[AbstractLayer, ...] = ()
@@ -273,7 +274,7 @@ class QPController(AbstractController):
             raise ValueError("QPController.clfs, .barriers and .layers must be tuples.")
         if self.slack_weights.shape != (len(self.clfs),):
             raise ValueError(f"QPController.slack_weights must have shape ({len(self.clfs)},) (one per CLF), got {self.slack_weights.shape}.")
-        if self.u_max.shape not in ((1,), (m,)):
+        if self.u_max is not None and self.u_max.shape not in ((1,), (m,)):
             raise ValueError(f"QPController.u_max must be a scalar or have shape ({m},), got {self.u_max.shape}.")
         if self.u_min is not None and jnp.shape(self.u_min) not in ((), (1,), (m,)):
             raise ValueError(f"QPController.u_min must be a scalar or have shape ({m},), got {jnp.shape(self.u_min)}.")
@@ -309,8 +310,11 @@ class QPController(AbstractController):
 
     def _bounds(self, dtype):
         m = self.model.input_dim
-        u_max = jnp.broadcast_to(self.u_max.astype(dtype), (m,))
-        u_min = -u_max if self.u_min is None else jnp.broadcast_to(jnp.asarray(self.u_min, dtype), (m,))
+        u_max = jnp.full((m,), jnp.inf, dtype) if self.u_max is None else jnp.broadcast_to(self.u_max.astype(dtype), (m,))
+        if self.u_min is None:
+            u_min = -u_max
+        else:
+            u_min = jnp.broadcast_to(jnp.asarray(self.u_min, dtype), (m,))
         return u_min, u_max
 
     def adapted(self, continuous) -> tuple["QPController", ControlAffinePlant]:
@@ -336,21 +340,19 @@ class QPController(AbstractController):
 
     def _input_rows(self, dtype):
         m = self.model.input_dim
-        u_min, u_max = self._bounds(dtype)
-        eye = jnp.eye(m, dtype=dtype)
-        A, b = [eye, -eye], [u_max, -u_min]
+        A, b = [jnp.zeros((0, m), dtype)], [jnp.zeros((0,), dtype)]
+        if not self._unbounded():
+            u_min, u_max = self._bounds(dtype)
+            eye = jnp.eye(m, dtype=dtype)
+            A, b = [eye, -eye], [u_max, -u_min]
         if self.input_polytope is not None:
             A.append(jnp.asarray(self.input_polytope[0], dtype))
             b.append(jnp.asarray(self.input_polytope[1], dtype))
         return jnp.concatenate(A), jnp.concatenate(b)
 
     def _unbounded(self) -> bool:
-        # Static test: concrete infinite bounds only (traced bounds take the active-set path).
-        try:
-            lo = -self.u_max if self.u_min is None else jnp.asarray(self.u_min)
-            return bool(jnp.all(jnp.isinf(self.u_max)) & jnp.all(jnp.isinf(lo)))
-        except jax.errors.ConcretizationTypeError:
-            return False
+        # Static: no bound rows at all (not a test of values, which may be traced).
+        return self.u_max is None and self.u_min is None
 
     def _path(self) -> str:
         if self.solver != "auto":
