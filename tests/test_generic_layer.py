@@ -224,3 +224,30 @@ def test_controller_without_rows_returns_the_nominal_control():
     u, _, diag = eqx.filter_jit(ctrl.sample)(jnp.zeros(()), jnp.zeros(3), (), ())
     np.testing.assert_array_equal(u, jnp.zeros(1))
     assert diag.barrier.shape == (0,)
+
+
+def test_two_clfs_and_a_polytope_take_the_active_set_path_and_match_scipy():
+    from scipy.optimize import minimize
+
+    a, b, rate, l = jnp.array([1.0, 0.0]), jnp.array([0.0, 2.0]), 1.5, jnp.array([3.0, 10.0])
+    clfs = (Lyapunov(lambda t, x, p: jnp.sum((x - p) ** 2), rate=rate, params=a),
+            Lyapunov(lambda t, x, p: jnp.sum((x - p) ** 2), rate=rate, params=b))
+    A_u = jnp.array([[1.0, 1.0], [1.0, -1.0], [-1.0, 1.0], [-1.0, -1.0]])  # |u1| + |u2| <= 1
+    ctrl = QPController(model=SINGLE_INTEGRATOR, clfs=clfs, slack_weights=l, input_polytope=(A_u, jnp.ones(4)))
+    assert ctrl._path() == "active_set"
+    x = jnp.array([-0.5, 0.7])
+    u, _, diag = eqx.filter_jit(ctrl.sample)(jnp.zeros(()), x, (), ())
+
+    # The same QP from hand-derived rows: L_gV_i = 2 (x - c_i), L_fV_i = 0; z = [u, rho].
+    H = np.diag([2.0, 2.0, 2 * float(l[0]), 2 * float(l[1])])
+    objective, jac = (lambda z: 0.5 * z @ H @ z), (lambda z: H @ z)
+
+    cons = [{"type": "ineq", "fun": lambda z, c=c, i=i: z[2 + i] - (2 * np.dot(np.asarray(x - c), z[:2]) + rate * float(jnp.sum((x - c) ** 2)))}
+            for i, c in enumerate((a, b))]
+    cons.append({"type": "ineq", "fun": lambda z: 1.0 - np.asarray(A_u) @ z[:2]})
+    ref = minimize(objective, np.array([0.0, 0.0, 10.0, 10.0]), jac=jac, constraints=cons, method="SLSQP",
+                   options={"ftol": 1e-13, "maxiter": 500})
+    assert ref.success, ref.message
+    np.testing.assert_allclose(u, ref.x[:2], atol=1e-6)
+    assert float(jnp.sum(jnp.abs(u))) == pytest.approx(1.0, abs=1e-9)  # the polytope is active
+    assert int(diag.qp_status) == 0
