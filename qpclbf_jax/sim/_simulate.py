@@ -9,9 +9,8 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, PyTree
 
 from .._compile import filter_jit
+from .._interfaces import AbstractController, AbstractPlant, Diagnostics
 from .._validation import check_controller_gains, guard_traced_gains
-from ..controllers._base import AbstractController, Diagnostics
-from ..plants._base import AbstractPlant
 from ..qp import QPStatus
 from ._metrics import Metrics, MetricsAccumulator
 from ._signals import AbstractDisturbance, NoDisturbance
