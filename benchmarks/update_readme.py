@@ -156,9 +156,48 @@ def rows():
                        f"(float32 {ours32.get('us_per_problem', float('nan')):.2g}) | **{ratio:.0f}×** qpax at tol 1e-10 "
                        f"({tight.get('us_per_problem', float('nan')):.3g} µs); ElastiQP {elastic.get('us_per_problem', float('nan')):.3g} µs; "
                        f"cvxpy+OSQP loop {loop.get('us_per_problem', float('nan')):,.0f} µs | {qp['device']}, {qp['cpu_count']} cores |")
+    out += anchor_rows()
     from tuning_rows import rows as tuning_rows  # the same folder: tuning, worst case, memory, Monte Carlo
 
     return out + tuning_rows()
+
+
+def _ratio(r):
+    return f"{r['median']:.2f}× ({r['min']:.2f}–{r['max']:.2f} by round)"
+
+
+def anchor_rows():
+    """The anchors of `bench_anchors.py`: hand-written JAX and Numba beside the library, same process."""
+    anchors = _load("anchors.json")
+    if not anchors:
+        return []
+    out = []
+    one = anchors.get("one_core")
+    if one:
+        for s in one["w1"]:
+            ns = s["ns_per_cell_step"]
+            out.append(f"| anchors: baseline QP-CLF surface (W1), {s['cells']:,} cells × {s['t_final']:g} s, float64, **one core** | "
+                       f"library {ns['library']:.0f} ns per cell-step; hand-written JAX {ns['hand_jax']:.0f}; Numba `@njit` "
+                       f"{ns['numba']:.0f} | library time / hand JAX {_ratio(s['library_over_hand_jax'])}; / Numba "
+                       f"{_ratio(s['library_over_numba'])} (< 1: the library is faster) | cpu, core {one['core']} |")
+        w2 = one["w2"]
+        ns = w2["ns_per_cell_step"]
+        hand = f"; / hand JAX {_ratio(w2['library_over_hand_jax'])}" if "library_over_hand_jax" in w2 else ""
+        out.append(f"| anchors: QP-ARCLF surface (W2), {w2['cells']} cells × {w2['t_final']:g} s, float64, **one core** | "
+                   f"library {ns['library']:.0f} ns per cell-step; Numba `@njit` {ns['numba']:.0f} | library time / Numba "
+                   f"{_ratio(w2['library_over_numba'])}{hand} | cpu, core {one['core']} |")
+        chain = " → ".join(f"{s['ns_per_cell_step']['library']:.0f}" for s in one["w1"])
+        out.append(f"| anchors: W1 cost per cell-step from {one['w1'][0]['cells']:,} to {one['w1'][-1]['cells']:,} cells | "
+                   f"{chain} ns | growth "
+                   f"{one['w1_library_cost_growth']:.2f}× (target ≤ 1.2×) | cpu, core {one['core']} |")
+    two = anchors.get("two_cores")
+    if two:
+        for key, label in (("w1", "W1"), ("w2", "W2")):
+            s = two[key]
+            out.append(f"| anchors: {label}, {s['cells']} cells × {s['t_final']:g} s, library sharded over 2 devices vs Numba `prange` "
+                       f"on 2 cores | library {s['ns_per_cell_step']['library']:.0f} ns per cell-step; Numba "
+                       f"{s['ns_per_cell_step']['numba']:.0f} | library time / Numba {_ratio(s['library_over_numba'])} | cpu, 2 cores |")
+    return out
 
 
 def main():
