@@ -93,11 +93,11 @@ def _sigma_min(z0, z1, mask, capacity):
 
 @njit
 def arclf_cell(theta0, theta1, b, t_final, dt, gamma, robust_gain, p00, p01, p11, alpha3, slack_weight, u_max, b0,
-               eta_a, eta_b, th_init0, th_init1, capacity, threshold, amplitude, omega, midpoint):
+               eta_a, eta_b, th_init0, th_init1, capacity, threshold, amplitude, omega, pairing):
     """One W2 cell: QP-ARCLF (spec §4.5) with the history stack, as `numpy_arclf_loop`, in scalar code.
 
-    `midpoint`: pair the one-sample-difference target with Φ at the interval's midpoint state (else the
-    sample's own, the literal backward pairing).
+    `pairing` (as `QPARCLF.pairing`): the regressor stored with a one-sample-difference target is
+    0 `"backward"` Φ(x_{k-1}), 1 `"midpoint"` Φ((x_{k-1} + x_k)/2), 2 `"interval"` (Φ(x_{k-1}) + Φ(x_k))/2.
     """
     n = int(round(t_final / dt))
     z0 = np.zeros(capacity)
@@ -115,9 +115,11 @@ def arclf_cell(theta0, theta1, b, t_final, dt, gamma, robust_gain, p00, p01, p11
         t = k * dt
         if pending:
             target = (x1 - px1) / dt - b0 * pu
-            if midpoint:
+            if pairing == 1:
                 m0, m1 = 0.5 * (px0 + x0), 0.5 * (px1 + x1)
                 c0, c1 = math.sin(m0), m1 * abs(m1)
+            elif pairing == 2:
+                c0, c1 = 0.5 * (pphi0 + math.sin(x0)), 0.5 * (pphi1 + x1 * abs(x1))
             else:
                 c0, c1 = pphi0, pphi1
             norm = math.sqrt(c0 * c0 + c1 * c1)
@@ -200,13 +202,13 @@ def _arclf_driver(parallel):
 
     @njit(parallel=parallel)
     def surface(theta_factor, b_factor, t_final, dt, gamma, robust_gain, p00, p01, p11, alpha3, slack_weight, u_max, b0,
-                eta_a, eta_b, th_init0, th_init1, capacity, threshold, amplitude, omega, midpoint):
+                eta_a, eta_b, th_init0, th_init1, capacity, threshold, amplitude, omega, pairing):
         cells = theta_factor.shape[0]
         out = np.empty((2, cells))
         for i in loop(cells):
             r, ru = arclf_cell(theta_factor[i], -theta_factor[i], b_factor[i], t_final, dt, gamma, robust_gain, p00, p01,
                                p11, alpha3, slack_weight, u_max, b0, eta_a, eta_b, th_init0, th_init1, capacity, threshold,
-                               amplitude, omega, midpoint)
+                               amplitude, omega, pairing)
             out[0, i] = r
             out[1, i] = ru
         return out
@@ -225,3 +227,6 @@ def clf_constants(gamma, q=(1.0, 1.0)):
     care = care_double_integrator(*q)
     alpha3 = min(q) / float(np.linalg.eigvalsh(care).max())
     return care[0, 0] / gamma**2, care[0, 1] / gamma, care[1, 1], alpha3
+
+
+PAIRING_CODES = {"backward": 0, "midpoint": 1, "interval": 2}

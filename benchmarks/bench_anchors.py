@@ -107,7 +107,7 @@ def numba_w1(parallel):
     return run
 
 
-def numba_w2(parallel, midpoint):
+def numba_w2(parallel, pairing):
     import _numba_ch2 as nb
 
     fn = nb.arclf_surface_parallel if parallel else nb.arclf_surface_serial
@@ -115,17 +115,16 @@ def numba_w2(parallel, midpoint):
 
     def run(a, b, t_final):
         return fn(1.0 + a, 1.0 + b, t_final, DT, GAMMA, ROBUST_GAIN, *consts, 100.0, 3.0, 1.0, 1.0, 1.0, 1.0, -1.0, 5, 0.1,
-                  0.5, 1.0, midpoint)
+                  0.5, 1.0, nb.PAIRING_CODES[pairing])
 
     return run
 
 
 def arclf_pairing():
-    """Whether the library's QP-ARCLF pairs difference targets with the interval midpoint (if it has that option)."""
+    """The library QP-ARCLF's default pairing of difference targets ("backward" where it has no such option)."""
     from qpclbf_jax.controllers import QPARCLF
 
-    pairing = getattr(QPARCLF, "target_pairing", None)
-    return isinstance(pairing, str) and pairing == "midpoint"
+    return getattr(QPARCLF, "pairing", "backward")
 
 
 def interleaved(fns, rounds):
@@ -208,12 +207,12 @@ def w2_section(t_final, rounds, parallel_numba=False, shard=False):
     start = time.perf_counter()
     lib_c = lib.lower(*args).compile()
     compile_s = time.perf_counter() - start
-    midpoint = arclf_pairing()
-    nb = numba_w2(parallel_numba, midpoint)
+    pairing = arclf_pairing()
+    nb = numba_w2(parallel_numba, pairing)
     nb(dth[:2], db[:2], 0.01)
     fns = {"library": lambda: lib_c(*args), "numba": lambda: nb(dth, db, t_final)}
     section = {}
-    if not shard and not midpoint:
+    if not shard:
         # The hand-written straight-line JAX of the same loop (its cost, not the per-cell metrics).
         gains = jnp.array([GAMMA, ROBUST_GAIN, 1.0, 1.0])
         hand = jit(lambda g, a, b: straight_line_arclf_surface_cost(g, 1.0 + a, 1.0 + b, t_final=t_final, dt=DT))
@@ -223,7 +222,7 @@ def w2_section(t_final, rounds, parallel_numba=False, shard=False):
     per_round = interleaved(fns, rounds)
     steps = cells * int(round(t_final / DT))
     section.update({
-        "cells": cells, "t_final": t_final, "rounds": per_round, "midpoint_pairing": midpoint,
+        "cells": cells, "t_final": t_final, "rounds": per_round, "pairing": pairing,
         "ns_per_cell_step": {k: 1e9 * statistics.median(r[k] for r in per_round) / steps for k in fns},
         "library_over_numba": summarise_ratio(per_round, "library", "numba"),
         "compile_s": compile_s, "numba_parallel": parallel_numba, "library_sharded": shard,
