@@ -35,11 +35,11 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float
+from jaxtyping import Array, Bool, Float
 
 from .._misc import as_float
 from ..estimators import KinematicKalmanFilter
-from ..estimators._kalman import KalmanState
+from ..estimators._kalman import KalmanState, SignalSmoother, SmootherState
 from ..laws import HistoryStack
 from ..laws._projection import projection
 from ..plants._underactuated import AbstractUnderactuatedPlant
@@ -180,6 +180,20 @@ class AdaptiveParameters(eqx.Module):
     weights: Float[Array, "k nf1"]
 
 
+class PendingPoints(eqx.Module):
+    r"""One recording candidate per network waiting for its smoothed $\hat{\dot e}_{s,l}$ (4.53).
+
+    Attributes:
+        smoother: `SmootherState` per network (leading axis $2n-1$): the fixed-point smoother of $e_s(t)$.
+        features: $\Phi_s(z_l)$ of the pending point.
+        offsets: $\nu_{s,l}$ of (4.53), computed at $t_l$.
+    """
+
+    smoother: SmootherState
+    features: Float[Array, "k nf1"]
+    offsets: Float[Array, " k"]
+
+
 class BacksteppingState(eqx.Module):
     r"""Discrete state of the proposed controller (all of it changes at the samples).
 
@@ -190,7 +204,11 @@ class BacksteppingState(eqx.Module):
         u_prev: The torque applied on the previous interval.
         errors: $e_1..e_{2n}$ at this sample.
         estimates: $\hat f_s(z)$ at this sample, $s = 2..2n$.
-        targets: The CL targets $\hat{\dot e}_s + \nu_s$ of this sample (from the KF residual), $s = 2..2n$.
+        targets: The KF-residual CL targets of this sample, $s = 2..2n$ (the stored ones with `cl_targets="kf_residual"`;
+            a diagnostic with the smoother targets).
+        pending: The candidates waiting for their smoothed targets (`cl_targets="smoother"`).
+        smoothed_targets: $\hat{\dot e}_{s,l|l+N_s} + \nu_{s,l}$ of the candidates finalised at this sample, else 0.
+        finalised: Which networks finalised a candidate at this sample (offered to the stack).
         barrier_gain: $K_b(h_1), K_b(h_2)$ (4.63).
         disturbance_estimate: $\hat D$ (4.61).
         beta: $\partial z^d_{2n}/\partial z_{2n}$ (spec §3.3).
@@ -203,6 +221,9 @@ class BacksteppingState(eqx.Module):
     errors: Float[Array, " m"]
     estimates: Float[Array, " k"]
     targets: Float[Array, " k"]
+    pending: PendingPoints
+    smoothed_targets: Float[Array, " k"]
+    finalised: Bool[Array, " k"]
     barrier_gain: Float[Array, " 2"]
     disturbance_estimate: Float[Array, ""]
     beta: Float[Array, ""]
@@ -247,6 +268,13 @@ class BacksteppingTVRQP(AbstractController):
         capacity, record_every, record_threshold: CL stack size $m$, offer period (samples) and novelty $\varepsilon$.
         enforce_barriers: add the TVRZCBF rows (static).
         last_step: `"exact"` (spec §3.3, default) or `"literal"` (static).
+        cl_targets: `"smoother"` (default, (4.53): $\hat{\dot e}_{s,l}$ of the recorded error signal by a fixed-point smoother,
+            plus $\nu_{s,l}$) or `"kf_residual"` (the causal identity $[s$ even$]r_{s/2} - \dot z^d_{s,u}$ with the KF
+            acceleration residual $r$, available at once) (static).
+        target_jerk, target_noise_std, target_lag: $q_j$ (per network), $\sigma_e$ and $N_s$ of the smoother (spec §6 [P]).
+        weight_feedforward: feed the weights' rates forward into $\dot z^d_{s,k}$ (spec §3.2; False is an ablation).
+        weight_bound, weight_tolerance: the repair: $\lVert\hat P_s\rVert$ bounded by the projection (4.7) (one bound per
+            network, or None for the thesis's unbounded law (4.51)).
         solver: the QP core's solver.
     """
 
@@ -279,6 +307,13 @@ class BacksteppingTVRQP(AbstractController):
     record_threshold: Float[Array, ""] = eqx.field(converter=as_float, default=0.1)
     enforce_barriers: bool = eqx.field(static=True, default=True)
     last_step: str = eqx.field(static=True, default="exact")
+    cl_targets: str = eqx.field(static=True, default="smoother")
+    target_jerk: Float[Array, " k"] = eqx.field(converter=as_float, default=100.0)
+    target_noise_std: Float[Array, ""] = eqx.field(converter=as_float, default=1e-4)
+    target_lag: int = eqx.field(static=True, default=50)
+    weight_feedforward: bool = eqx.field(static=True, default=True)
+    weight_bound: Float[Array, " k"] | None = eqx.field(converter=lambda v: None if v is None else as_float(v), default=None)
+    weight_tolerance: Float[Array, ""] = eqx.field(converter=as_float, default=0.1)
     # A factory, not an instance: an array built at import would start JAX's backend then (fixing its device count
     # and dtype before the user's `jax.config`/`XLA_FLAGS` settings).
     solver: ActiveSetQP = eqx.field(default_factory=lambda: ActiveSetQP(relax_weight=1e6))
@@ -295,6 +330,10 @@ class BacksteppingTVRQP(AbstractController):
             raise ValueError(
                 f"{owner}.networks.centres must have shape ({2 * n - 1}, n_f, {2 * n}), got {self.networks.centres.shape}."
             )
+        if self.cl_targets not in ("smoother", "kf_residual"):
+            raise ValueError(f"{owner}.cl_targets must be 'smoother' or 'kf_residual', got {self.cl_targets!r}.")
+        if not isinstance(self.target_lag, int) or self.target_lag < 1:
+            raise ValueError(f"{owner}.target_lag must be an int >= 1, got {self.target_lag!r}.")
         if self.last_step not in ("exact", "literal"):
             raise ValueError(f"{owner}.last_step must be 'exact' or 'literal', got {self.last_step!r}.")
         if (
@@ -397,8 +436,48 @@ class BacksteppingTVRQP(AbstractController):
                 continue
             w = theta.weights[s - 2]
             phi = self.networks.feature(s - 2, z)
-            rows.append(self.adaptation_gain * (phi * e[s - 1] + b[s - 2] - H[s - 2] @ w - self.leakage * w))
-        return AdaptiveParameters(kr_rate, jnp.stack(rows))
+            rate = self.adaptation_gain * (phi * e[s - 1] + b[s - 2] - H[s - 2] @ w - self.leakage * w)
+            rows.append(self._project_weight_rate(s - 2, w, rate))
+        rates = jnp.stack(rows)
+        if not self.weight_feedforward:  # ablation: z^d treats the weights as constants (their rates not fed forward)
+            rates = jnp.zeros_like(rates)
+        return AdaptiveParameters(kr_rate, rates)
+
+    def _weight_bounds(self):
+        k = 2 * self.num_dof - 1
+        return jnp.broadcast_to(self.weight_bound, (k,))
+
+    def _project_weight_rate(self, index, w, rate):
+        r"""$\mathrm{Proj}(\hat P_s, \dot{\hat P}_s)$ (4.7) with the bound `weight_bound` (the repair), else the rate itself."""
+        if self.weight_bound is None:
+            return rate
+        return projection(w, rate, self._weight_bounds()[index], self.weight_tolerance)
+
+    def weight_step(self, weights, phi, e_net, moments):
+        r"""One sample of (4.51) for every network: the linearly implicit step (spec §6), then the projection (4.7).
+
+        With `weight_bound` set, the step's increment is projected as a rate, $\hat P^+ = \hat P + \Delta t\,
+        \mathrm{Proj}(\hat P, (\hat P_{impl} - \hat P)/\Delta t)$, and the result is scaled radially back onto the
+        invariant ball $\lVert\hat P
+Vert \le \hat P_{max}\sqrt{1+
+u}$ where a finite step would leave it (property (i)
+        of Def. 16 holds for the continuous law; this is its sampled counterpart).
+        """
+
+        def implicit(w, f, e, info, b, bound):
+            # (I + dt G (H + sigma I)) w+ = w + dt G (Phi e + sum Phi_l y_l): exact for the stiff CL part (spec §6).
+            eye = jnp.eye(w.shape[0], dtype=w.dtype)
+            rhs = w + self.dt * self.adaptation_gain * (f * e + b)
+            w_new = jnp.linalg.solve(eye + self.dt * self.adaptation_gain * (info + self.leakage * eye), rhs)
+            if self.weight_bound is None:
+                return w_new
+            w_new = w + self.dt * projection(w, (w_new - w) / self.dt, bound, self.weight_tolerance)
+            radius = bound * jnp.sqrt(1.0 + self.weight_tolerance)
+            norm = jnp.sqrt(jnp.sum(w_new**2))
+            return w_new * jnp.minimum(1.0, radius / jnp.where(norm > 0, norm, 1.0))
+
+        bounds = jnp.ones((weights.shape[0],), weights.dtype) if self.weight_bound is None else self._weight_bounds()
+        return jax.vmap(implicit)(weights, phi, e_net, *moments, bounds)
 
     @staticmethod
     def cl_moments(stacks):
@@ -462,7 +541,7 @@ class BacksteppingTVRQP(AbstractController):
         zero_theta = jax.tree_util.tree_map(jnp.zeros_like, theta)
         return jnp.stack([jax.jvp(f, (z, t, theta), (tangent_z, jnp.zeros_like(t), zero_theta))[1] for f in fns])
 
-    def cl_targets(self, fns, z, t, theta, residual):
+    def residual_targets(self, fns, z, t, theta, residual):
         r"""Targets of (4.53) for the networks $s = 2..2n$.
 
         $[s$ even$]\,r_{s/2} - \dot z^d_{s,u}$ (spec §6), with $r$ the acceleration residual.
@@ -471,6 +550,32 @@ class BacksteppingTVRQP(AbstractController):
         zd_u = self.unknown_rates(fns, z, t, theta, residual)
         own = jnp.stack([residual[s // 2 - 1] if s % 2 == 0 else jnp.zeros((), z.dtype) for s in range(2, m + 1)])
         return own - zd_u[1:]
+
+    def target_offsets(self, fns, z, t, theta, moments, u_n, last_known_rate):
+        r"""$\nu_{s}$ of (4.53) at this sample, $s = 2..2n$ (spec §6 table).
+
+        $\nu_s = \dot z^d_{s,k} - z_{s+1} - [s\ \text{even}]\,f_{k,s/2}(z)$ for $s < 2n$ and
+        $\nu_{2n} = \dot z^d_{2n,k}(u_n) - f_{k,n}(z) - b_0u_n$ at the applied $u_n$ (`last_known_rate` $= A_0 + \beta b_0u_n$).
+        Then $\dot e_s + \nu_s$ is the step's lump plus its disturbance, $f_{un,\cdot} (+ d_m)$, exactly.
+        """
+        m = 2 * self.num_dof
+        fk = self.model.known_functions(z)
+        b0 = self.model.input_gain().astype(z.dtype)
+        out = []
+        for s in range(2, m):
+            rate = self.known_rate(fns[s - 1], z, t, theta, moments, s - 1, jnp.zeros((), z.dtype))
+            out.append(rate - z[s] - (fk[s // 2 - 1] if s % 2 == 0 else 0.0))
+        out.append(last_known_rate - fk[-1] - b0 * u_n)
+        return jnp.stack(out)
+
+    def _target_smoother_update(self, pending_smoother, signals, start):
+        k = signals.shape[0]
+        jerk = jnp.broadcast_to(self.target_jerk, (k,))
+
+        def one(q, st, y, go):
+            return SignalSmoother(self.dt, q, self.target_noise_std, lag=self.target_lag).update(st, y, go)
+
+        return jax.vmap(one)(jerk, pending_smoother, signals, start)
 
     def gain_step(self, gains, errors):
         r"""One sample of (4.46) for every $k_{ri}$: forward Euler, backward Euler where it would cross $k_{r,\max}$.
@@ -503,6 +608,13 @@ class BacksteppingTVRQP(AbstractController):
         stacks = jax.tree_util.tree_map(lambda a: jnp.stack([a] * (m - 1)), one)
         q, qdot = x0[:n], x0[n:]
         zero = jnp.zeros((), dtype)
+        # Broad prior: e_s(0) is not known before the first sample (recording starts later, after the filter settles).
+        smoother = SignalSmoother(self.dt, 1.0, self.target_noise_std, lag=self.target_lag).init(zero, 10.0, 1e3)
+        pending = PendingPoints(
+            smoother=jax.tree_util.tree_map(lambda a: jnp.stack([a] * (m - 1)), smoother),
+            features=jnp.zeros((m - 1, self._num_features()), dtype),
+            offsets=jnp.zeros((m - 1,), dtype),
+        )
         return (), BacksteppingState(
             theta=theta,
             filter=self.estimator.init(q, qdot),
@@ -511,6 +623,9 @@ class BacksteppingTVRQP(AbstractController):
             errors=jnp.zeros((m,), dtype),
             estimates=jnp.zeros((m - 1,), dtype),
             targets=jnp.zeros((m - 1,), dtype),
+            pending=pending,
+            smoothed_targets=jnp.zeros((m - 1,), dtype),
+            finalised=jnp.zeros((m - 1,), bool),
             barrier_gain=jnp.zeros((2,), dtype),
             disturbance_estimate=zero,
             beta=zero,
@@ -561,7 +676,7 @@ class BacksteppingTVRQP(AbstractController):
         sol = three_variable_qp(weights, jnp.stack(rows_A), jnp.stack(rows_b), self.solver)
         v = sol.z[2]
         u = (c0 + v) / b_eff
-        extras = dict(h=h, kb=kb, beta=beta, a0=a0, c0=c0, b_eff=b_eff, phi0=phi0, fns=fns)
+        extras = dict(h=h, kb=kb, beta=beta, a0=a0, c0=c0, b_eff=b_eff, phi0=phi0, fns=fns, last_known_rate=a0 + beta * b0 * u)
         return u, v, jnp.maximum(sol.z[0], 0.0), sol.status, errors, extras
 
     def sample(self, t, x, continuous, discrete):
@@ -585,25 +700,42 @@ class BacksteppingTVRQP(AbstractController):
         phi = self._features(z)
         if self.networks is not None:
             e_net = jnp.stack(errors[1:])
-
-            def implicit(w, f, e, info, b):
-                # (I + dt G (H + sigma I)) w+ = w + dt G (Phi e + sum Phi_l y_l): exact for the stiff CL part (spec §6).
-                eye = jnp.eye(w.shape[0], dtype=w.dtype)
-                rhs = w + self.dt * self.adaptation_gain * (f * e + b)
-                return jnp.linalg.solve(eye + self.dt * self.adaptation_gain * (info + self.leakage * eye), rhs)
-
-            weights = jax.vmap(implicit)(theta.weights, phi, e_net, *moments)
-            targets = self.cl_targets(ex["fns"], z, t, theta, residual)
+            weights = self.weight_step(theta.weights, phi, e_net, moments)
+            targets = self.residual_targets(ex["fns"], z, t, theta, residual)
             due = jnp.abs(t / (self.dt * self.record_every) - jnp.round(t / (self.dt * self.record_every))) < 1e-6
             started = t > 2 * self.dt * self.record_every  # the KF acceleration has converged (broad prior at t0)
+            if self.cl_targets == "kf_residual":
 
-            def record(stacks):
-                return jax.vmap(lambda s, f, y: s.record(f, y, self.record_threshold, started)[0])(stacks, phi, targets)
+                def record(stacks):
+                    return jax.vmap(lambda s, f, y: s.record(f, y, self.record_threshold, started)[0])(stacks, phi, targets)
 
-            stacks = jax.lax.cond(due, record, lambda s: s, st.stacks)
+                stacks = jax.lax.cond(due, record, lambda s: s, st.stacks)
+                pending, smoothed_targets, finalised = st.pending, jnp.zeros_like(targets), jnp.zeros(targets.shape, bool)
+            else:
+                # (4.53): a candidate (Phi_l, nu_l) waits while the fixed-point smoother of e_s looks N_s samples ahead;
+                # one pending candidate per network (a new one starts once the last is finalised).
+                start = due & started & ~st.pending.smoother.active
+                offsets_now = jax.lax.cond(
+                    jnp.any(start),
+                    lambda: self.target_offsets(ex["fns"], z, t, theta, moments, u, ex["last_known_rate"]),
+                    lambda: jnp.zeros_like(targets),
+                )
+                features = jnp.where(start[:, None], phi, st.pending.features)
+                offsets = jnp.where(start, offsets_now, st.pending.offsets)
+                smoother, finalised, smoothed, _ = self._target_smoother_update(st.pending.smoother, e_net, start)
+                smoothed_targets = jnp.where(finalised, smoothed[:, 1] + offsets, 0.0)
+
+                def record(stacks):
+                    return jax.vmap(lambda s, f, y, go: s.record(f, y, self.record_threshold, go)[0])(
+                        stacks, features, smoothed_targets, finalised
+                    )
+
+                stacks = jax.lax.cond(jnp.any(finalised), record, lambda s: s, st.stacks)
+                pending = PendingPoints(smoother, features, offsets)
         else:
             weights, stacks = theta.weights, st.stacks
             targets = jnp.zeros((m - 1,), z.dtype)
+            pending, smoothed_targets, finalised = st.pending, jnp.zeros_like(targets), jnp.zeros(targets.shape, bool)
         estimates = jnp.einsum("kr,kr->k", theta.weights, phi) if self.networks is not None else jnp.zeros((m - 1,), z.dtype)
         new = BacksteppingState(
             theta=AdaptiveParameters(kr, weights),
@@ -613,6 +745,9 @@ class BacksteppingTVRQP(AbstractController):
             errors=jnp.stack(errors),
             estimates=estimates,
             targets=targets,
+            pending=pending,
+            smoothed_targets=smoothed_targets,
+            finalised=finalised,
             barrier_gain=ex["kb"],
             disturbance_estimate=d_hat,
             beta=ex["beta"],

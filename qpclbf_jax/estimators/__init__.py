@@ -3,5 +3,6 @@
 from ._kalman import (
     KalmanState as KalmanState,
     KinematicKalmanFilter as KinematicKalmanFilter,
+    SignalSmoother as SignalSmoother,
     SmootherState as SmootherState,
 )

@@ -164,3 +164,78 @@ class KinematicKalmanFilter(eqx.Module):
         done = active & (age >= self.lag)
         new = SmootherState(mean, cov, active & ~done, jnp.where(done, 0, age).astype(jnp.int32))
         return new, done, mean[:, 3:], mean[:, :3]
+
+
+class SignalSmoother(eqx.Module):
+    r"""Fixed-point smoother of scalar signals measured alone (position only): the OFPS of (4.53).
+
+    Chapter 4 identifies $\hat{\dot e}_{s,l}$, the derivative of a recorded error signal $e_s(t)$, by an optimal
+    fixed-point smoother (spec Ch.4 §6 [P]): the constant-acceleration model of `KinematicKalmanFilter` per signal,
+    $[e, \dot e, \ddot e]$, with the measurement $y_k = e_k + v_k$ only ($H = [1, 0, 0]$, $R = \sigma_e^2$), and the
+    frozen-copy augmentation of `KinematicKalmanFilter.smoother_update`. Each signal has its own fixed point, so a
+    batch of signals is `jax.vmap` over `update` (one state per signal).
+
+    Attributes:
+        dt: Sample period.
+        jerk_intensity: $q_j$ of the white-jerk model.
+        measurement_std: $\sigma_e$.
+        lag: $N_s$, the samples of look-ahead (static).
+    """
+
+    dt: Float[Array, ""] = eqx.field(converter=as_float)
+    jerk_intensity: Float[Array, ""] = eqx.field(converter=as_float, default=100.0)
+    measurement_std: Float[Array, ""] = eqx.field(converter=as_float, default=1e-4)
+    lag: int = eqx.field(static=True, default=50)
+
+    def __check_init__(self):
+        for name in ("dt", "jerk_intensity", "measurement_std"):
+            try:
+                if not float(getattr(self, name)) > 0:
+                    raise ValueError(f"SignalSmoother.{name} must be > 0, got {float(getattr(self, name))}.")
+            except TypeError:
+                pass
+        if not isinstance(self.lag, int) or self.lag < 1:
+            raise ValueError(f"SignalSmoother.lag must be an int >= 1, got {self.lag!r}.")
+
+    def init(self, y0: Float[Array, ""], position_std=None, rate_std=1.0) -> SmootherState:
+        r"""One signal at $y_0$ (std `position_std`, default $\sigma_e$), zero rate and acceleration with std `rate_std`."""
+        dtype = jnp.result_type(y0, float)
+        mean = jnp.stack([jnp.asarray(y0, dtype), jnp.zeros((), dtype), jnp.zeros((), dtype)])
+        p_std = self.measurement_std if position_std is None else jnp.asarray(position_std, dtype)
+        r_var = jnp.asarray(rate_std, dtype) ** 2
+        P0 = jnp.diag(jnp.stack([jnp.asarray(p_std, dtype) ** 2, r_var, r_var]))
+        P0 = P0.astype(dtype)
+        cov = jnp.zeros((1, 6, 6), dtype).at[0, :3, :3].set(P0).at[0, 3:, 3:].set(P0)
+        return SmootherState(jnp.concatenate([mean, mean])[None], cov, jnp.asarray(False), jnp.asarray(0, jnp.int32))
+
+    def update(
+        self, state: SmootherState, y: Float[Array, ""], start: Bool[Array, ""]
+    ) -> tuple[SmootherState, Bool[Array, ""], Float[Array, " 3"], Float[Array, " 3"]]:
+        r"""One sample: predict, (when `start` and none pending) freeze a copy of the prior, update with $y$.
+
+        Returns:
+            `(state, done, smoothed, filtered)`: `done` is True at the sample where the fixed point has been smoothed
+            over `lag` samples; `smoothed` is then $[\hat e, \hat{\dot e}, \hat{\ddot e}]_{l|l+N_s}$; `filtered` is the
+            causal $\hat s_{k|k}$.
+        """
+        dtype = state.mean.dtype
+        A3, Q3 = _discrete_model(self.dt, self.jerk_intensity, dtype)
+        A = jnp.zeros((6, 6), dtype).at[:3, :3].set(A3).at[3:, 3:].set(jnp.eye(3, dtype=dtype))
+        Q = jnp.zeros((6, 6), dtype).at[:3, :3].set(Q3)
+        mean = state.mean[0] @ A.T
+        cov = A @ state.cov[0] @ A.T + Q
+        begin = start & ~state.active
+        tiled = jnp.block([[cov[:3, :3], cov[:3, :3]], [cov[:3, :3], cov[:3, :3]]])
+        mean = jnp.where(begin, jnp.concatenate([mean[:3], mean[:3]]), mean)
+        cov = jnp.where(begin, tiled, cov)
+        H = jnp.zeros((6,), dtype).at[0].set(1.0)
+        S = H @ cov @ H + self.measurement_std**2
+        K = cov @ H / S
+        mean = mean + K * (y - H @ mean)
+        I_KH = jnp.eye(6, dtype=dtype) - jnp.outer(K, H)
+        cov = I_KH @ cov @ I_KH.T + self.measurement_std**2 * jnp.outer(K, K)  # Joseph form
+        active = state.active | begin
+        age = jnp.where(begin, 0, jnp.where(active, state.age + 1, 0))
+        done = active & (age >= self.lag)
+        new = SmootherState(mean[None], cov[None], active & ~done, jnp.where(done, 0, age).astype(jnp.int32))
+        return new, done, mean[3:], mean[:3]

@@ -88,6 +88,13 @@ _PROPOSED = {
     "rho": Field("number", 0.05, positive=True),
     "clf_slack_weight": Field("number", 100.0, positive=True, doc="sigma_r"),
     "last_step": Field("string", "exact", choices=("exact", "literal")),
+    "cl_targets": Field("string", "smoother", choices=("smoother", "kf_residual"), doc="(4.53) fixed-point smoother, or the KF residual"),
+    "target_jerk": Field("vector", [100.0, 100.0, 100.0], positive=True, doc="q_j of the e_s smoothers, one per network (spec §15 #15)"),
+    "target_noise_std": Field("number", 1e-4, positive=True, doc="sigma_e of the e_s smoothers"),
+    "target_lag": Field("int", 50, positive=True, doc="N_s, smoother look-ahead (samples)"),
+    "weight_feedforward": Field("bool", True, doc="feed the weights' rates forward into z^d (spec §3.2); false: an ablation"),
+    "weight_bound": Field("vector", [], positive=True, doc="repair: ||P_s|| bounded by the projection (4.7), one per network; [] = none"),
+    "weight_tolerance": Field("number", 0.1, positive=True, doc="nu of the weights' projection"),
     "kf_jerk": Field("number", 100.0, positive=True),
     "kf_position_std": Field("number", 1e-4, positive=True),
     "kf_velocity_std": Field("number", 1e-3, positive=True),
@@ -122,6 +129,10 @@ def build_proposed(spec, model, reference):
     ):
         if len(spec[name]) != length:
             fail(f"controller.{name}", f"expected {length} numbers for n = {n}, got {len(spec[name])}")
+    if len(spec["target_jerk"]) != 2 * n - 1:
+        fail("controller.target_jerk", f"expected {2 * n - 1} numbers (one per network) for n = {n}, got {len(spec['target_jerk'])}")
+    if spec["weight_bound"] and len(spec["weight_bound"]) != 2 * n - 1:
+        fail("controller.weight_bound", f"expected [] or {2 * n - 1} numbers (one per network) for n = {n}, got {len(spec['weight_bound'])}")
     dt = spec["sample_period"]
     nets = (
         random_networks(
@@ -166,6 +177,13 @@ def build_proposed(spec, model, reference):
         record_threshold=spec["record_threshold"],
         enforce_barriers=spec["enforce_barriers"],
         last_step=spec["last_step"],
+        cl_targets=spec["cl_targets"],
+        target_jerk=jnp.asarray(spec["target_jerk"]),
+        target_noise_std=spec["target_noise_std"],
+        target_lag=spec["target_lag"],
+        weight_feedforward=spec["weight_feedforward"],
+        weight_bound=jnp.asarray(spec["weight_bound"]) if spec["weight_bound"] else None,
+        weight_tolerance=spec["weight_tolerance"],
     )
 
 
@@ -231,7 +249,7 @@ def true_lumps(controller: BacksteppingTVRQP, plant, disturbance, traj):
         qddot = plant.accelerations(x[:n], x[n:], u, d)
         residual = qddot - controller.model.nominal_accelerations(z, u[0])
         fns, _ = controller.virtual_input_functions(controller.cl_moments(disc.stacks))
-        return controller.cl_targets(fns, z, t, disc.theta, residual)
+        return controller.residual_targets(fns, z, t, disc.theta, residual)
 
     return jit(jax.vmap(one))(traj.ts, traj.xs, traj.us, traj.discrete_states)
 
@@ -246,6 +264,19 @@ def _to_numpy(metrics):
     return out
 
 
+_LUMP_AXES = (  # (thesis name, unit) of the lump learned at step s = 2, 3, 4 of the flexible joint (spec §3.4)
+    ("$f_{un,1} + d_{m1}$", "rad/s$^2$"),
+    ("$f_{un,3}$", "rad/s"),
+    ("$f_{un,4} + d_{m2}$", "rad/s$^2$"),
+)
+
+
+def _lump_axis(j):
+    if j < len(_LUMP_AXES):
+        return _LUMP_AXES[j]
+    return (f"lump of step {j + 2}", "")
+
+
 def _plot_case(scenario, reference, runs, path_prefix: Path):
     import matplotlib
 
@@ -253,58 +284,76 @@ def _plot_case(scenario, reference, runs, path_prefix: Path):
     import matplotlib.pyplot as plt
 
     files = []
-    prop = [lbl for lbl, r in runs.items() if r["kind"] == "proposed"]
-    base = [lbl for lbl, r in runs.items() if r["kind"] == "baseline"]
+    labels = list(runs)
+    colours = {lbl: f"C{i}" for i, lbl in enumerate(labels)}  # one colour per controller in every figure
+    prop = [lbl for lbl in labels if runs[lbl]["kind"] == "proposed"]
+    base = [lbl for lbl in labels if runs[lbl]["kind"] == "baseline"]
+    learned = [lbl for lbl in prop if runs[lbl]["lumps"] is not None]
+    if learned:
+        k = runs[learned[0]]["lumps"].shape[1]
+        fig, axs = plt.subplots(k, 1, figsize=(10, 2.8 * k + 0.8), sharex=True, constrained_layout=True)
+        for j, ax in enumerate(np.atleast_1d(axs)):
+            name, unit = _lump_axis(j)
+            lim = 0.0
+            for lbl in learned:
+                r = runs[lbl]
+                lump, est = r["lumps"][:, j], r["estimates"][:, j]
+                ax.plot(r["ts"], lump, color=colours[lbl], lw=0.5, alpha=0.35, label=f"{lbl}: true lump (with d)")
+                ax.plot(r["ts"], est, color=colours[lbl], lw=1.2, label=f"{lbl}: RBF estimate")
+                finite = np.abs(lump[np.isfinite(lump)])
+                lim = max(lim, 1.3 * np.percentile(finite, 99.0) if finite.size else 1.0)
+            ax.set_ylim(-lim, lim)  # robust limits: a lump that blows up does not flatten the rest (peaks in the JSON)
+            ax.set_ylabel(f"{name} ({unit})")
+            ax.set_title(f"step {j + 2}", fontsize=8, loc="left")
+            ax.grid(alpha=0.3)
+        np.atleast_1d(axs)[0].legend(fontsize=7, loc="upper right", ncol=2)
+        np.atleast_1d(axs)[-1].set_xlabel("t (s)")
+        fig.suptitle("Fig. 4.1 (ours): unknown lumps and their RBF estimates, flexible joint", fontsize=10)
+        files.append(_save(fig, path_prefix, "fig4_1_estimates"))
     if prop:
-        r = runs[prop[0]]
-        ts = r["ts"]
-        if r["lumps"] is not None:
-            k = r["lumps"].shape[1]
-            fig, axs = plt.subplots(k, 1, figsize=(9, 2.6 * k), sharex=True)
-            for j, ax in enumerate(np.atleast_1d(axs)):
-                ax.plot(ts, r["lumps"][:, j], lw=0.6, label=f"lump of step {j + 2} (true, with d)")
-                ax.plot(ts, r["estimates"][:, j], lw=1.0, label=f"$\\hat f$ of step {j + 2}")
-                ax.legend(fontsize=7, loc="upper right")
-                ax.grid(alpha=0.3)
-            np.atleast_1d(axs)[-1].set_xlabel("t (s)")
-            fig.suptitle(f"{scenario.title}: unknown functions and RBF estimates (cf. Fig. 4.1)")
-            fig.tight_layout()
-            files.append(_save(fig, path_prefix, "fig4_1_estimates"))
-        fig, axs = plt.subplots(1, 3, figsize=(14, 4))
-        zd = np.asarray(jax.vmap(lambda t: reference.value(t)[0])(jnp.asarray(ts)))
-        axs[0].plot(ts, zd, "k--", label="$z_1^d$")
-        axs[0].plot(ts, r["xs"][:, 0], label="$z_1$")
-        axs[0].set_xlabel("t (s)")
-        axs[0].legend()
-        axs[1].plot(r["xs"][:, 0], r["xs"][:, 1], lw=0.6)  # (z1, z2) = (q1, q1-dot)
-        axs[1].set_xlabel("$z_1$")
-        axs[1].set_ylabel("$z_2$")
-        axs[1].set_title("phase portrait")
-        for j in range(r["kr"].shape[1]):
-            axs[2].plot(ts, r["kr"][:, j], label=f"$k_{{r{j + 1}}}$")
-        axs[2].set_xlabel("t (s)")
-        axs[2].legend()
-        fig.suptitle(f"{scenario.title} (cf. Fig. 4.2)")
-        fig.tight_layout()
-        files.append(_save(fig, path_prefix, "fig4_2_tracking_gains"))
-        fig, axs = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
-        axs[0].plot(ts, r["h"][:, 0], label="$h_1$")
-        axs[0].plot(ts, r["h"][:, 1], label="$h_2$")
-        axs[0].axhline(0.0, color="k", lw=0.6)
-        axs[1].plot(ts, r["kb"][:, 0], label="$K_b(h_1)$")
-        axs[1].plot(ts, r["kb"][:, 1], label="$K_b(h_2)$")
+        fig, axs = plt.subplots(1, 3, figsize=(15, 4.2), constrained_layout=True)
+        ts0 = runs[prop[0]]["ts"]
+        zd = np.asarray(jax.vmap(lambda t: reference.value(t)[0])(jnp.asarray(ts0)))
+        axs[0].plot(ts0, zd, "k--", lw=1.0, label="$z_1^d$")
+        styles = ("-", "--", ":", "-.")
+        for i, lbl in enumerate(prop):
+            r = runs[lbl]
+            axs[0].plot(r["ts"], r["xs"][:, 0], color=colours[lbl], lw=0.8, label=lbl)
+            axs[1].plot(r["xs"][:, 0], r["xs"][:, 1], color=colours[lbl], lw=0.5, label=lbl)  # (z1, z2) = (q1, q1-dot)
+            for j in range(r["kr"].shape[1]):
+                axs[2].plot(r["ts"], r["kr"][:, j], color=colours[lbl], ls=styles[j % 4], lw=0.8,
+                            label=f"$k_{{r{j + 1}}}$ ({lbl})" if i == 0 or j == 0 else None)
+        axs[0].set_ylim(-1.5, 1.5)
+        axs[0].set(xlabel="t (s)", ylabel="$z_1 = q_1$ (rad)", title="tracking")
+        axs[1].set(xlabel="$z_1$ (rad)", ylabel="$z_2$ (rad/s)", title="phase portrait", xlim=(-1.5, 1.5), ylim=(-4, 4))
+        axs[2].set(xlabel="t (s)", ylabel="robust gains $k_{ri}$", title="robust gains (line style: i = 1..4)")
         for ax in axs:
-            ax.legend()
+            ax.legend(fontsize=6)
+            ax.grid(alpha=0.3)
+        fig.suptitle("Fig. 4.2 (ours): tracking, phase portrait and robust gains", fontsize=10)
+        files.append(_save(fig, path_prefix, "fig4_2_tracking_gains"))
+        fig, axs = plt.subplots(2, 1, figsize=(10, 6), sharex=True, constrained_layout=True)
+        for lbl in prop:
+            r = runs[lbl]
+            axs[0].plot(r["ts"], r["h"][:, 0], color=colours[lbl], lw=0.8, label=f"$h_1$ ({lbl})")
+            axs[0].plot(r["ts"], r["h"][:, 1], color=colours[lbl], lw=0.8, ls="--", label=f"$h_2$ ({lbl})")
+            axs[1].plot(r["ts"], r["kb"][:, 0], color=colours[lbl], lw=0.8, label=f"$K_b(h_1)$ ({lbl})")
+            axs[1].plot(r["ts"], r["kb"][:, 1], color=colours[lbl], lw=0.8, ls="--", label=f"$K_b(h_2)$ ({lbl})")
+        axs[0].axhline(0.0, color="k", lw=0.6)
+        axs[0].set_ylim(-0.5, 2.0 * SAFE_BOUND + 0.2)
+        axs[0].set_ylabel("$h_i$ (rad)")
+        axs[1].set_ylabel("$K_b$ (rad/s$^2$)")
+        for ax in axs:
+            ax.legend(fontsize=6, ncol=2)
             ax.grid(alpha=0.3)
         axs[1].set_xlabel("t (s)")
-        fig.suptitle(f"{scenario.title} (cf. Fig. 4.3)")
-        fig.tight_layout()
+        fig.suptitle("Fig. 4.3 (ours): barrier functions and kernel barrier gains", fontsize=10)
         files.append(_save(fig, path_prefix, "fig4_3_barriers"))
-    fig, axs = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
+    fig, axs = plt.subplots(2, 1, figsize=(10, 6.5), sharex=True, constrained_layout=True)
     for lbl in prop + base:
         r = runs[lbl]
-        axs[0].plot(r["ts"], r["e1"], lw=0.8, label=lbl)
-        axs[1].plot(r["ts"], r["xs"][:, -2], lw=0.8, label=lbl)  # z_{2n-1} = q_n
+        axs[0].plot(r["ts"], r["e1"], color=colours[lbl], lw=0.8, label=lbl)
+        axs[1].plot(r["ts"], r["xs"][:, -2], color=colours[lbl], lw=0.8, label=lbl)  # z_{2n-1} = q_n
     for s in (1, -1):
         axs[1].axhline(s * SAFE_BOUND, color="r", ls="--", lw=0.8)
     # Fixed limits around the safe set, so a run that loses the loop does not flatten the others (its peak is in the title).
@@ -318,8 +367,7 @@ def _plot_case(scenario, reference, runs, path_prefix: Path):
     for ax in axs:
         ax.legend(fontsize=7)
         ax.grid(alpha=0.3)
-    fig.suptitle(f"{scenario.title} (cf. Fig. 4.4)")
-    fig.tight_layout()
+    fig.suptitle("Fig. 4.4 (ours): link tracking error and motor angle against the safe set", fontsize=10)
     files.append(_save(fig, path_prefix, "fig4_4_comparison"))
     return files
 
@@ -377,18 +425,47 @@ def run_table(scenario, out_dir: Path, progress):
                 kr_bound=float(controller.gain_ultimate_bound),
                 kr_final=kr[-1].tolist(),
                 beta_range=[float(np.min(ds.beta)), float(np.max(ds.beta))],
+                kr_fraction_at_bound=np.mean(kr >= 0.99 * float(controller.gain_bound), axis=0).tolist(),
+            )
+            # Why a gain sits at its bound: (4.46) settles where mean(e tanh(e/a)) = sigma k, so a mean drive above
+            # sigma k_r,max holds k_ri at the projection bound.
+            errs = np.asarray(ds.errors)
+            drive = errs * np.tanh(errs / np.asarray(controller.widths))
+            res.update(
+                error_rms=np.sqrt(np.nanmean(errs**2, axis=0)).tolist(),
+                gain_drive_mean=np.nanmean(drive, axis=0).tolist(),
+                gain_leak_at_bound=(np.asarray(controller.gain_leakage) * float(controller.gain_bound)).tolist(),
             )
             run.update(kr=kr, h=h, kb=np.asarray(ds.barrier_gain))
             if controller.networks is not None:
                 progress("  true unknown functions at the saved samples (for Fig. 4.1)...")
                 lumps = np.asarray(true_lumps(controller, plant, disturbance, traj))
+                # The part of each lump that is a function of the state: the same lump with d = 0 along the same run.
+                # The rest, gain(z, theta) x d_m(t), is what no network of z can represent (spec §16 item 11).
+                state_part = np.asarray(true_lumps(controller, plant, None, traj))
                 est = np.asarray(ds.estimates)
                 half = lumps.shape[0] // 4
                 err = np.abs(est - lumps)
+                weights = np.asarray(ds.theta.weights)
+
+                def rms(a, axis=0):
+                    a = np.where(np.isfinite(a), a, np.nan)
+                    return np.sqrt(np.nanmean(a**2, axis=axis)).tolist()
+
                 res.update(
-                    estimate_rms_error_first_quarter=np.sqrt(np.mean(err[:half] ** 2, axis=0)).tolist(),
-                    estimate_rms_error_last_quarter=np.sqrt(np.mean(err[-half:] ** 2, axis=0)).tolist(),
-                    lump_rms=np.sqrt(np.mean(lumps**2, axis=0)).tolist(),
+                    estimate_rms_error_first_quarter=rms(err[:half]),
+                    estimate_rms_error_last_quarter=rms(err[-half:]),
+                    lump_rms=rms(lumps),
+                    lump_state_part_rms=rms(state_part),
+                    lump_disturbance_part_rms=rms(lumps - state_part),
+                    estimate_rms=rms(est),
+                    estimate_error_vs_state_part_rms=rms(est - state_part),
+                    weight_norm_max=np.max(np.linalg.norm(weights, axis=-1), axis=0).tolist(),
+                    weight_norm_final=np.linalg.norm(weights[-1], axis=-1).tolist(),
+                    weight_bound=None if controller.weight_bound is None else np.broadcast_to(
+                        np.asarray(controller.weight_bound), (weights.shape[1],)).tolist(),
+                    weight_ultimate_bound=None if controller.weight_bound is None else (np.broadcast_to(
+                        np.asarray(controller.weight_bound), (weights.shape[1],)) * np.sqrt(1 + float(controller.weight_tolerance))).tolist(),
                 )
                 run.update(lumps=lumps, estimates=est)
         runs[variant["label"]] = run
