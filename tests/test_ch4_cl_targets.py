@@ -139,3 +139,29 @@ def test_smoother_cl_targets_equal_the_smoothed_error_rates():
                 np.testing.assert_allclose(stored, [smoothed[k, j]], rtol=0, atol=1e-12)
             checked += 1
     assert checked >= 3  # at least one finalised point per network in 0.2 s
+
+
+@pytest.mark.slow  # full size: 20 s at 1 ms with three networks (about 2.5 CPU-minutes, 20 wall-minutes on a loaded 2-core box)
+def test_shipped_networks_on_configuration_stays_safe_with_the_disturbance():
+    """The scenario's networks-on repair variant, full horizon, with d1, d2 and the noise: |z3| < 2 pi/5, weights bounded."""
+    jax.config.update("jax_enable_x64", True)
+    from qpclbf_jax.experiments._build import (
+        build_controller,
+        build_disturbance,
+        build_plant,
+        build_reference,
+        simulate_kwargs,
+    )
+    from qpclbf_jax.experiments._schema import load_scenario
+    from qpclbf_jax.sim import simulate
+
+    sc = load_scenario("ch4-flexible-joint")
+    variant = next(v for v in sc.variants if v["type"] == "backstepping_tvr_qp" and v["networks"] and v["weight_bound"])
+    kw = simulate_kwargs(sc.simulation)
+    ctrl = build_controller(variant, build_plant(sc.model), build_reference(sc.reference), kw["dt"])
+    tr = simulate(build_plant(sc.plant), ctrl, jnp.asarray(sc.simulation["x0"]), disturbance=build_disturbance(sc.disturbances), **kw)
+    assert not bool(tr.diverged)
+    assert float(jnp.max(jnp.abs(tr.xs[:, 1]))) < 2 * np.pi / 5  # x = [q1, q2, q1-dot, q2-dot]: z3 = q2
+    assert float(tr.metrics.barrier_violation) <= 1e-6
+    norms = np.linalg.norm(np.asarray(tr.discrete_states.theta.weights), axis=-1).max(0)
+    assert np.all(norms <= np.asarray(variant["weight_bound"]) * np.sqrt(1 + variant["weight_tolerance"]) * (1 + 1e-9)), norms

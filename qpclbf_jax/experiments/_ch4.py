@@ -620,6 +620,15 @@ def _table_claims(scenario, output):
                 f"beta in [{p['beta_range'][0]:.3g}, {p['beta_range'][1]:.3g}]",
             ),
         ]
+        if p.get("weight_bound") is not None:
+            claims.append(
+                _claim(
+                    f"repair (4.7) on the weights: every ||P_s|| <= P_max,s sqrt(1+nu), {tag}",
+                    bool(np.all(np.asarray(p["weight_norm_max"]) <= np.asarray(p["weight_ultimate_bound"]) * (1 + 1e-9))),
+                    f"max ||P_s|| {np.round(p['weight_norm_max'], 3).tolist()}, bounds {np.round(p['weight_ultimate_bound'], 3).tolist()}",
+                    kind="construction",
+                )
+            )
         if "estimate_rms_error_last_quarter" in p:
             first, last = np.asarray(p["estimate_rms_error_first_quarter"]), np.asarray(p["estimate_rms_error_last_quarter"])
             claims.append(
