@@ -17,7 +17,15 @@ z^d_s}{\partial\theta}\Lambda(z,t,\theta),$$
 
 computed *exactly* by one `jax.jvp` of the (nested) function $z^d_s$; the nesting is the recursion itself. The
 unknown part $\dot z^d_{s,u} = \sum_j \partial z^d_s/\partial z_{2j}\,(f_{un,j} + d_{mj})$ is another JVP, with the
-acceleration residual $r_j = \ddot q_j - \ddot q_{nom,j}$ as tangent; it gives the CL targets of (4.53).
+acceleration residual $r_j = \ddot q_j - \ddot q_{nom,j}$ as tangent; it gives the `cl_targets="kf_residual"` variant of
+the CL targets. The default is (4.53) as the thesis states it: $f_{un,l} = \hat{\dot e}_{s,l} + \nu_{s,l}$, with
+$\hat{\dot e}_{s,l}$ from a fixed-point smoother of the recorded error signal $e_s$ (`SignalSmoother`, $N_s$ samples of
+look-ahead; one pending candidate per network) and $\nu_{s,l}$ (`target_offsets`) computed at $t_l$.
+
+**Weights' projection (a repair, beyond the thesis):** with `weight_bound` set, the rate of (4.51) is projected by (4.7),
+$\dot{\hat P}_s = \mathrm{Proj}(\hat P_s, \cdot)$, in the law *and* in its feed-forward $\Lambda$, so the networks (and
+their slopes in $z$) stay bounded. Without it the networks chase the lumps' disturbance content (gain x $d(t)$, not a
+function of $z$) and the flexible joint loses the loop (the scenario's notes).
 
 **Last step** (spec §3.3): $z^d_{2n}$ depends on $z_{2n}$ through the $-z_{2i+1}$ term of $f_{k,i}$, so $\dot z^d_{2n,k} = A_0 +
 \beta b_0u_n$
