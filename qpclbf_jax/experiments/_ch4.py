@@ -294,15 +294,16 @@ def _plot_case(scenario, reference, runs, path_prefix: Path):
         fig, axs = plt.subplots(k, 1, figsize=(10, 2.8 * k + 0.8), sharex=True, constrained_layout=True)
         for j, ax in enumerate(np.atleast_1d(axs)):
             name, unit = _lump_axis(j)
-            lim = 0.0
+            lims = []
             for lbl in learned:
                 r = runs[lbl]
                 lump, est = r["lumps"][:, j], r["estimates"][:, j]
                 ax.plot(r["ts"], lump, color=colours[lbl], lw=0.5, alpha=0.35, label=f"{lbl}: true lump (with d)")
                 ax.plot(r["ts"], est, color=colours[lbl], lw=1.2, label=f"{lbl}: RBF estimate")
                 finite = np.abs(lump[np.isfinite(lump)])
-                lim = max(lim, 1.3 * np.percentile(finite, 99.0) if finite.size else 1.0)
-            ax.set_ylim(-lim, lim)  # robust limits: a lump that blows up does not flatten the rest (peaks in the JSON)
+                lims.append(1.3 * np.percentile(finite, 99.0) if finite.size else 1.0)
+            lim = min(lims)  # the tightest controller's scale: a run whose lumps blow up is clipped (peaks in the JSON)
+            ax.set_ylim(-lim, lim)
             ax.set_ylabel(f"{name} ({unit})")
             ax.set_title(f"step {j + 2}", fontsize=8, loc="left")
             ax.grid(alpha=0.3)
