@@ -27,7 +27,7 @@ from ..plants._control_affine import ControlAffinePlant, control_affine_view
 from ..plants._mass_damper import AbstractIsolatedPlant
 from ..sim._signals import AbstractReference
 from ._fcl_qp_clbf import FCLQPCLBF, estimates_from_theta
-from ._qp_arclf import QPARCLF, CLDiscreteState, PendingSample
+from ._qp_arclf import QPARCLF
 from ._qp_controller import AbstractLayer, ChainFeedforward, ChainInputWeight, QPController
 
 
@@ -89,16 +89,9 @@ class ARCLFLayer(AbstractLayer):
         return discrete, (stack, smoothing)
 
     def after_solve(self, t, x, u, continuous, discrete, scratch, model):
-        """The pending sample (and the smoother's fixed point), as `QPARCLF.sample` keeps them."""
+        """The pending sample (and the smoother's fixed point): `QPARCLF._keep_sample`."""
         stack, smoothing = scratch
-        phi = self.inner.model.regressor(x)
-        pending = PendingSample(phi, x[1], u[0], t, jnp.asarray(True))
-        new = CLDiscreteState(stack, pending, discrete.smoother, discrete.smoothing_regressor, discrete.smoothing_control)
-        if smoothing is not None:
-            began, phi_now = smoothing
-            new = eqx.tree_at(lambda d: (d.smoothing_regressor, d.smoothing_control), new,
-                              (jnp.where(began, phi_now, new.smoothing_regressor), jnp.where(began, u[0], new.smoothing_control)))
-        return new
+        return self.inner._keep_sample(discrete, stack, smoothing, t, x, self.inner.model.regressor(x), u[0])
 
     def rate(self, t, x, u, continuous, discrete, model, controller):
         """`QPARCLF.rate` (2.41)."""

@@ -195,14 +195,22 @@ class QPARCLF(AbstractController):
         u, v_opt, rho, status, V = outer_layer(
             self.clf, self.robust_gain, self.slack_weight, self.u_max, self.b0, xi, y_d_ddot, v_ad
         )
+        new = self._keep_sample(discrete, stack, smoothing, t, x, phi, u)
+        diag = make_diagnostics(xi, V, v_opt, rho, status, jnp.zeros((0,), xi.dtype), self.u_max)
+        return jnp.reshape(u, (1,)), new, diag
+
+    def _keep_sample(self, discrete: CLDiscreteState, stack, smoothing, t, x, phi, u) -> CLDiscreteState:
+        """The discrete state after a sample: the pending point (difference mode) and the smoother's fixed point.
+
+        One place for this bookkeeping: the generic path's `ARCLFLayer` calls it too.
+        """
         pending = PendingSample(phi, x, u, t, jnp.asarray(True))
         new = CLDiscreteState(stack, pending, discrete.smoother, discrete.smoothing_regressor, discrete.smoothing_control)
         if smoothing is not None:
             began, phi_now = smoothing
             new = eqx.tree_at(lambda d: (d.smoothing_regressor, d.smoothing_control), new,
                               (jnp.where(began, phi_now, new.smoothing_regressor), jnp.where(began, u, new.smoothing_control)))
-        diag = make_diagnostics(xi, V, v_opt, rho, status, jnp.zeros((0,), xi.dtype), self.u_max)
-        return jnp.reshape(u, (1,)), new, diag
+        return new
 
     def rate(self, t, x, u, theta_hat, discrete):
         """The CL law (2.41), with the stack frozen over the interval."""
