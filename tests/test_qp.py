@@ -799,3 +799,117 @@ def test_import_does_not_change_jax_config():
         "assert before == after, (before, after)"
     )
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+# ------------------------------------------------------------------ statuses you can trust (#18)
+
+INACCURATE = int(qp.QPStatus.inaccurate._value)
+INVALID = int(qp.QPStatus.invalid_input._value)
+
+
+def _invalid_cases():
+    H = np.array([[2.0, 0.3], [0.3, 1.0]])
+    c = np.array([-4.0, -3.0])
+    A = np.array([[1.0, 1.0], [1.0, -1.0], [0.5, 2.0]])
+    b = np.array([1.0, 0.5, 3.0])
+    cases = []
+    for value in (np.nan, np.inf, -np.inf):
+        for arg in range(4):
+            args = [x.copy() for x in (H, c, A, b)]
+            if arg == 3 and value == np.inf:
+                continue  # b = +inf is the documented absent row
+            args[arg].flat[1 if arg == 0 else 0] = value
+            if arg == 0:
+                args[0][1, 0] = value
+            cases.append((f"{['H', 'c', 'A', 'b'][arg]}={value}", *args))
+    cases.append(("H=-I", -np.eye(2), c, A, b))
+    cases.append(("H=0", np.zeros((2, 2)), c, A, b))
+    cases.append(("H indefinite", np.array([[1.0, 2.0], [2.0, 1.0]]), c, A, b))
+    cases.append(("H singular", np.array([[1.0, 1.0], [1.0, 1.0]]), c, A, b))
+    return cases
+
+
+@pytest.mark.parametrize("solver", [qp.ActiveSetQP(), qp.ActiveSetQP(method="enumerate"), qp.ProjectedGradientQP()],
+                         ids=["dual", "enumerate", "pg"])
+def test_invalid_inputs_are_reported_with_zeros(solver):
+    solve = eqx.filter_jit(solver.solve)
+    for name, H, c, A, b in _invalid_cases():
+        for dtype in (np.float64, np.float32):
+            sol = solve(*(jnp.asarray(x, dtype) for x in (H, c, A, b)))
+            assert int(sol.status._value) == INVALID, (name, dtype)
+            for leaf in (sol.z, sol.multipliers, sol.violation):
+                assert (np.asarray(leaf) == 0).all(), (name, dtype)
+    # An absent row (b = +inf) may hold anything in A; a masked row anything at all.
+    H, c, A, b = _invalid_cases()[0][1:]
+    H, A, b = np.eye(2), A.copy(), b.copy()
+    A[2], b[2] = np.nan, np.inf
+    sol = solve(H, c, A, b)
+    assert int(sol.status._value) == SOLVED
+    A[2], b[2] = np.nan, np.nan
+    sol = solve(H, c, A, b, np.array([True, True, False]))
+    assert int(sol.status._value) == SOLVED
+
+
+def test_closed_form_invalid_and_overflow():
+    cf = jax.jit(qp.solve_scalar_slack_qp)
+    for args in [(np.nan, 1.0, 1.0, -1.0, 1.0), (1.0, np.inf, 1.0, -1.0, 1.0), (1.0, 1.0, 0.0, -1.0, 1.0),
+                 (1.0, 1.0, -2.0, -1.0, 1.0), (1.0, 1.0, 1.0, np.inf, 2.0), (1.0, 1.0, 1.0, -1.0, -np.inf),
+                 (1.0, 1.0, 1.0, np.nan, 1.0)]:
+        sol = cf(*args)
+        assert int(sol.status._value) == INVALID, args
+        assert all((np.asarray(x) == 0).all() for x in (sol.z, sol.multipliers, sol.violation))
+    # psi1 = 1e300: psi1**2 overflows, the closed form returns a wrong (finite) point and the
+    # KKT check catches it.
+    sol = cf(1.0, 1e300, 1.0, -1.0, 1.0)
+    assert int(sol.status._value) == INACCURATE
+    assert np.isfinite(np.asarray(sol.z)).all()
+
+
+def test_scaled_kkt_residual_flags_each_condition():
+    from qpclbf_jax.qp._kkt import scaled_kkt_residual
+
+    H, c = np.diag([2.0, 4.0]), np.array([-2.0, -4.0])  # unconstrained minimiser (1, 1)
+    A, b, mask = np.array([[1.0, 0.0], [0.0, 1.0]]), np.array([0.5, 2.0]), np.ones(2, bool)
+    z, lam = np.array([0.5, 1.0]), np.array([1.0, 0.0])  # exact: row 0 active with lambda 1
+    res = lambda z, lam: float(scaled_kkt_residual(H, c, A, b, mask, jnp.asarray(z), jnp.asarray(lam)))
+    assert res(z, lam) < 1e-15
+    assert res(z + [1e-6, 0], lam) > 1e-7  # primal infeasible
+    assert res(z, lam + [1e-6, 0]) > 1e-7  # stationarity
+    assert res(z, [1.0, -1e-6]) > 1e-7  # sign (and stationarity)
+    assert res([0.4, 1.0], [1.0, 0.0]) > 1e-2  # a multiplier on a slack row
+    # Scale-invariant: the same problem with rows x1e8 and variables x1e-8 gives the same residual.
+    d, e = np.array([1e-8, 1e5]), np.array([1e8, 1e-3])
+    Hs, cs, As, bs = H / np.outer(d, d), c / d, e[:, None] * A / d[None, :], e * b
+    assert abs(float(scaled_kkt_residual(Hs, cs, As, bs, mask, jnp.asarray(z * d + [1e-6 * d[0], 0]),
+                                         jnp.asarray(lam / e))) - res(z + [1e-6, 0], lam)) < 1e-12
+
+
+@pytest.mark.parametrize("method", ["dual", "enumerate"])
+def test_weakly_active_row_gives_the_slack_side_derivative(method):
+    # At z* = 0 row 1 is active with lambda 1 and row 0 is active with lambda 0 (weakly active);
+    # the dual method adds row 0 first (z_u violates it most), so without the documented rule
+    # it would differentiate with row 0 in the set. The documented gradient is that of the QP
+    # without row 0: dz/db0 = 0, the right derivative (row 0 loosened).
+    H, c = np.diag([2.0, 4.0]), np.array([0.0, -1.0])
+    A = np.array([[0.5, 2.0], [0.0, 1.0], [1.0, -3.0]])
+    b = np.array([0.0, 0.0, 5.0])
+    solver = qp.ActiveSetQP(method=method)
+    w = jnp.array([1.0, -1.3])
+
+    def f(b):
+        return w @ solver.solve(H, c, A, b).z
+
+    # Under vmap, copies nudged to either side of the kink by rounding-level shifts must all
+    # give the same, documented derivative.
+    shifts = np.array([0.0, 1e-17, -1e-17, 1e-16, -1e-16])
+    bs = b[None] + np.outer(shifts, [1.0, 0.0, 0.0])
+    sols = jax.jit(jax.vmap(lambda b: solver.solve(H, c, A, b)))(bs)
+    assert (_status(sols) == SOLVED).all()
+    gb = jax.jit(jax.vmap(jax.grad(f)))(bs)
+    np.testing.assert_allclose(np.asarray(gb), np.broadcast_to([0.0, -1.3, 0.0], gb.shape), atol=1e-12)
+    # The right derivative by finite differences agrees; the left one (row tightened) is 2.
+    fj = jax.jit(f)
+    eps = 1e-6
+    right = (float(fj(b + [eps, 0, 0])) - float(fj(b))) / eps
+    left = (float(fj(b)) - float(fj(b - [eps, 0, 0]))) / eps
+    assert abs(right) < 1e-8 and abs(left - 2.0) < 1e-6

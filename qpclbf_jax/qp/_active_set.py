@@ -8,18 +8,29 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float
 
+from .._linalg import backward_sub_t, forward_sub
 from .._misc import as_float
-from ._base import AbstractQPSolver, QPSolution, QPStatus, prepare_problem, violation_of
+from ._base import (
+    AbstractQPSolver,
+    QPSolution,
+    QPStatus,
+    guard_solution,
+    prepare_problem,
+    violation_of,
+)
 from ._kkt import (
+    ActiveSystem,
     Whitened,
+    farkas_certified,
     feas_rtol,
     gi_rtol,
+    kkt_rtol,
     kkt_score,
-    kkt_solve,
     ldl_solve,
     masked_system,
     pivot_rtol,
     residual_scale,
+    scaled_kkt_residual,
 )
 from ._select import dual_active_set
 
@@ -50,8 +61,9 @@ def enumerate_active_sets(
     grouped by size so each group is one batched, unrolled $j \times j$ solve.
 
     Returns:
-        `(active, score)`: the membership of the best subset and its score. Ties (degenerate
-        problems, where several sets give the same $z$) go to the smallest, first subset.
+        `(active, score)`: the membership of the best subset and its score. Ties to rounding
+        (degenerate problems, where several sets give the same $z$) go to the smallest, first
+        subset.
     """
     k = M.shape[-1]
     diag = jnp.diagonal(M)
@@ -77,7 +89,12 @@ def enumerate_active_sets(
         np.put_along_axis(member, idx, True, axis=1)
         members.append(member)
     scores_all = jnp.concatenate(scores)
-    best = jnp.argmin(scores_all)
+    # Ties at rounding level (degenerate problems: several sets give the same z, e.g. with a
+    # weakly active row) go to the first, smallest set, so weakly active rows stay out of the
+    # differentiated set, as in the dual method.
+    lowest = jnp.min(scores_all)
+    tie = 100 * jnp.finfo(r.dtype).eps * (1 + jnp.max(jnp.where(mask, jnp.abs(r), 0), initial=0))
+    best = jnp.argmax(scores_all <= lowest + tie)
     return jnp.asarray(np.concatenate(members))[best], scores_all[best]
 
 
@@ -205,11 +222,33 @@ class ActiveSetQP(AbstractQPSolver):
     from the same differentiable KKT solve with $M + I/w$; the status is `relaxed`,
     `multipliers` are $\lambda = w s$ and `violation` is $\max_i s_i$. The relaxation is never
     used on a feasible QP, so there the solution is exact whatever $w$ (and $\partial z/\partial
-    w = 0$). A selection or Newton loop that runs out of iterations gives status `max_iter`.
+    w = 0$). With `method="dual"` the infeasibility must also be *certified*: the dual method's
+    Farkas vector $y \ge 0$ is checked in the original coordinates (`farkas_certified`:
+    $|A^\top y| \le \varepsilon^{3/4}|A|^\top y$ componentwise, $b^\top y < -\sqrt\varepsilon\,|b|^\top y$),
+    because its dependence test works in the $H^{-1}$ metric, which an ill-conditioned $H$
+    distorts; an uncertified infeasibility gives `inaccurate` (with the relaxed point).
 
-    Every output is finite, also in float32; the dtype of the result is that of the inputs. In
+    **Statuses you can trust.** `solved` is granted only when the returned point passes the
+    scaled KKT check (`scaled_kkt_residual` $\le$ `kkt_rtol`: 3.7e-11 in float64, 2.4e-5 in
+    float32). When the first KKT solve fails it, one step of iterative refinement on the same
+    factors follows (`ActiveSystem.refine`); if that fails too, the status is `inaccurate`
+    (`max_iter` when the selection ran out of steps) and the point with the smaller residual is
+    returned. NaN or infinite data ($b_i = +\infty$, an absent row, excepted; $b_i = -\infty$ is
+    a row that can never hold) and an $H$ that is not positive definite in its dtype (a Cholesky
+    pivot $d_j \le n\varepsilon H_{jj}$, `cholesky_checked`: $H \preceq 0$, $H$ indefinite,
+    singular, or in float32 a condition number beyond ~1e6) give `invalid_input`, with `z`,
+    `multipliers` and `violation` all zero. Every output is finite, in every dtype (an overflow
+    inside gives zeros and `inaccurate`); the dtype of the result is that of the inputs. In
     float32 a relaxed solution is accurate to about $\varepsilon\, w \lVert A\rVert^2 /
     \lambda_{\min}(H)$ relative (the conditioning of the elastic problem).
+
+    **Derivative at a weakly active row** (active with $\lambda_i = 0$, where the solution map
+    has a kink): such rows are left out of the differentiated set (multipliers zero to rounding
+    are dropped after the dual method, `weak_rows`; the enumeration breaks ties to rounding
+    towards the smallest set). The gradient is therefore the derivative of the QP *without* the
+    weakly active rows: the one-sided derivative for perturbations that make those rows slack
+    (e.g. $\partial z/\partial b_i = 0$, the right derivative in $b_i$). It is the same on every
+    call and under `vmap`, whatever path the selection took.
 
     Attributes:
         relax_weight: $w > 0$, the weight of the squared row violations in the relaxation
@@ -252,12 +291,13 @@ class ActiveSetQP(AbstractQPSolver):
             row_mask: `False` where a row does not exist; `None` means every row exists.
 
         Returns:
-            A `QPSolution`; `status` is `solved` or, for an infeasible QP, `relaxed`.
+            A `QPSolution`, always finite; `status` is `solved`, `relaxed` (a certified
+            infeasible QP), `inaccurate`, `max_iter` or `invalid_input` (see above).
 
         Raises:
             ValueError: If a shape does not fit the problem form (checked before tracing).
         """
-        H, c, A, b, mask = prepare_problem(H, c, A, b, row_mask)
+        H, c, A, b, mask, finite = prepare_problem(H, c, A, b, row_mask)
         max_iter = 4 * A.shape[0] + 10 if self.max_iter is None else self.max_iter
         return _solve_exact(
             H,
@@ -265,6 +305,7 @@ class ActiveSetQP(AbstractQPSolver):
             A,
             b,
             mask,
+            finite,
             self.relax_weight,
             self.method,
             max_iter,
@@ -272,57 +313,123 @@ class ActiveSetQP(AbstractQPSolver):
         )
 
 
+def weak_rows(lam, Vnorm, y, active, dtype):
+    r"""Rows of `active` whose multiplier is zero to rounding: $\lambda_i\lVert V_i\rVert \le 10k\varepsilon\,(\lVert y\rVert + \sum_j \lambda_j \lVert V_j\rVert)$.
+
+    $\lambda_i \lVert V_i\rVert$ is how far row $i$ moves the whitened minimiser $u = L^\top z$.
+    """
+    k = lam.shape[0]
+    moves = jnp.where(active, jnp.abs(lam) * Vnorm, 0)
+    scale = jnp.sqrt(y @ y) + jnp.sum(moves)
+    return active & (moves <= 10 * k * jnp.finfo(dtype).eps * scale)
+
+
+def certificate_rtols(dtype) -> tuple[float, float]:
+    r"""`(rtol_rows, rtol_gap)` of `farkas_certified` for the dual method: $\varepsilon^{3/4}$, $\sqrt\varepsilon$."""
+    eps = float(jnp.finfo(dtype).eps)
+    return eps**0.75, eps**0.5
+
+
+def _solve_unconstrained(W, H, c, dtype) -> QPSolution:
+    """No rows: $z = -H^{-1}c$, checked and refined like every other solve."""
+    zeros = jnp.zeros((0,), dtype)
+    A0, b0, m0 = jnp.zeros((0, H.shape[0]), dtype), zeros, jnp.zeros((0,), bool)
+    z0 = W.z_of(zeros)
+    sg = jax.lax.stop_gradient
+    g = sg(H) @ sg(z0) + sg(c)
+    z1 = z0 + sg(_whitened_correction(W, g))
+    res0 = scaled_kkt_residual(H, c, A0, b0, m0, z0, zeros)
+    res1 = scaled_kkt_residual(H, c, A0, b0, m0, z1, zeros)
+    tol = kkt_rtol(dtype)
+    z = jnp.where((res0 > tol) & (res1 < res0), z1, z0)
+    status = QPStatus.where(jnp.minimum(res0, res1) <= tol, QPStatus.solved, QPStatus.inaccurate)
+    return QPSolution(z, zeros, status, jnp.zeros((), dtype))
+
+
+def _whitened_correction(W, g):
+    r"""$-H^{-1} g$ with the factor of $W$: $-L^{-\top}L^{-1}g$."""
+    return backward_sub_t(W.L, -forward_sub(W.L, g[:, None])[:, 0])
+
+
 def _solve_exact(
-    H, c, A, b, mask, relax_weight, method, max_iter, max_relax_iter
+    H, c, A, b, mask, finite, relax_weight, method, max_iter, max_relax_iter
 ) -> QPSolution:
     n, k = H.shape[0], A.shape[0]
     dtype = H.dtype
     W = Whitened(H, c, A, b)
+    invalid = ~finite | ~W.pd
     if k == 0:
-        z = W.z_of(jnp.zeros((0,), dtype))
-        return QPSolution(
-            z, jnp.zeros((0,), dtype), QPStatus.solved, jnp.zeros((), dtype)
-        )
+        return guard_solution(_solve_unconstrained(W, H, c, dtype), invalid)
     w = jnp.asarray(relax_weight, dtype=dtype)
     rtol = pivot_rtol(dtype)
-    Ms, rs = jax.lax.stop_gradient(W.M), jax.lax.stop_gradient(W.r)
+    sg = jax.lax.stop_gradient
+    Ms, rs = sg(W.M), sg(W.r)
     tol = feas_rtol(dtype) * residual_scale(rs, mask)
     if method == "enumerate":
         active_exact, best = enumerate_active_sets(Ms, rs, mask, min(n, k), rtol)
         feasible = best <= tol
         exact_converged = jnp.array(True)
+        # No certificate on this path: "no subset passes the KKT test" is its infeasibility test.
+        certified = jnp.array(True)
     else:
-        sg = jax.lax.stop_gradient
         gi_tol = jnp.asarray(gi_rtol(dtype), dtype)
-        active_exact, feasible, exact_converged = dual_active_set(
+        active_exact, feasible, exact_converged, lam_gi, cert = dual_active_set(
             sg(W.V), sg(W.y), Ms, sg(b), mask, gi_tol, max_iter, rtol
         )
+        # Weakly active rows (multiplier zero to rounding) leave the differentiated set: the
+        # documented one-sided derivative (see `ActiveSetQP`), independent of the path taken.
+        Vnorm = jnp.sqrt(jnp.maximum(jnp.diagonal(Ms), 0))
+        active_exact = active_exact & ~weak_rows(lam_gi, Vnorm, sg(W.y), active_exact, dtype)
+        certified = farkas_certified(A, b, mask, cert, *certificate_rtols(dtype))
     active_relax, converged = elastic_newton(
-        W, b, mask, w, feasible, max_relax_iter, rtol, tol
+        W, b, mask, w, feasible | invalid, max_relax_iter, rtol, tol
     )
     sol = finish(
-        W, A, b, mask, w, feasible, active_exact, active_relax, converged, rtol
+        W, H, c, A, b, mask, w, feasible, active_exact, active_relax, converged, certified,
+        exact_converged, rtol,
     )
-    return eqx.tree_at(
-        lambda s: s.status,
-        sol,
-        QPStatus.where(exact_converged, sol.status, QPStatus.max_iter),
-    )
+    return guard_solution(sol, invalid)
 
 
 def finish(
-    W, A, b, mask, w, feasible, active_exact, active_relax, relax_converged, rtol
+    W, H, c, A, b, mask, w, feasible, active_exact, active_relax, relax_converged, certified,
+    exact_converged, rtol,
 ) -> QPSolution:
-    """The one differentiable KKT solve on the selected set, and the `QPSolution` around it."""
+    r"""The one differentiable KKT solve on the selected set, its check, and the `QPSolution`.
+
+    On the exact branch the point is granted `solved` only when `scaled_kkt_residual` is at most
+    `kkt_rtol`; otherwise one step of iterative refinement on the same factors is taken (kept
+    when it lowers the residual) and the status is `solved` if that passes, else `max_iter`
+    (selection not converged) or `inaccurate`. Under `vmap` both are computed: the refinement is
+    a few triangular solves on the factors already built, no new factorisation. On the relaxed
+    branch the status is `relaxed` when the relaxation converged and the infeasibility is
+    `certified`, else `max_iter` / `inaccurate`.
+    """
     k = A.shape[0]
+    dtype = w.dtype
     active = jax.lax.stop_gradient(jnp.where(feasible, active_exact, active_relax))
     # D = I/w only for the relaxation; `where` (not a product) keeps d/dw exactly 0 when feasible.
-    D = jnp.where(feasible, jnp.zeros((k,), w.dtype), jnp.broadcast_to(1 / w, (k,)))
-    z, lam, _ = kkt_solve(W, active, D, rtol)
-    status = QPStatus.where(
-        feasible,
+    D = jnp.where(feasible, jnp.zeros((k,), dtype), jnp.broadcast_to(1 / w, (k,)))
+    system = ActiveSystem(W, active, D, rtol)
+    z0, lam0 = system.solve()
+    z1, lam1 = system.refine(H, c, A, b, z0, lam0)
+    res0 = scaled_kkt_residual(H, c, A, b, mask, z0, lam0)
+    res1 = scaled_kkt_residual(H, c, A, b, mask, z1, lam1)
+    tol = kkt_rtol(dtype)
+    use_refined = feasible & (res0 > tol) & (res1 < res0)
+    z = jnp.where(use_refined, z1, z0)
+    lam = jnp.where(use_refined, lam1, lam0)
+    passed = jnp.minimum(res0, res1) <= tol
+    status_exact = QPStatus.where(
+        passed,
         QPStatus.solved,
-        QPStatus.where(relax_converged, QPStatus.relaxed, QPStatus.max_iter),
+        QPStatus.where(exact_converged, QPStatus.inaccurate, QPStatus.max_iter),
     )
-    viol = jnp.where(feasible, jnp.zeros_like(w), violation_of(A, b, mask, z))
+    status_relax = QPStatus.where(
+        relax_converged,
+        QPStatus.where(certified, QPStatus.relaxed, QPStatus.inaccurate),
+        QPStatus.max_iter,
+    )
+    status = QPStatus.where(feasible, status_exact, status_relax)
+    viol = jnp.where(feasible & passed, jnp.zeros_like(w), violation_of(A, b, mask, z))
     return QPSolution(z, lam, status, viol)

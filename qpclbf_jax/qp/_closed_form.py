@@ -15,6 +15,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Bool, Float
 
 from ._base import QPSolution, QPStatus
+from ._kkt import kkt_rtol, scaled_kkt_residual
 
 _PSI1_TINY = 1e-12
 
@@ -121,9 +122,16 @@ def solve_scalar_slack_qp(
         hard_lower: Lower end of the hard interval, or `None` for $-\infty$.
         hard_upper: Upper end of the hard interval, or `None` for $+\infty$.
 
+    **Status** from the scaled KKT check (`scaled_kkt_residual`) of the standard form of the
+    problem solved (exact, so it fails only on overflow: `inaccurate`, zeros). A NaN argument,
+    an infinite `psi0`, `psi1` or `slack_weight`, `slack_weight` $\le 0$ (not a convex QP), a
+    lower end $+\infty$ or an upper end $-\infty$ (a bound that can never hold) give
+    `invalid_input` and zeros.
+
     Returns:
         A `QPSolution` with `z = [v, rho]` and multipliers of `[CLF, lower, upper]`, the same
-        format as `ActiveSetQP` on the standard-form problem. Differentiable in every argument.
+        format as `ActiveSetQP` on the standard-form problem; always finite. Differentiable in
+        every argument.
     """
     psi0, psi1, l, lower, upper = (
         jnp.asarray(x)
@@ -165,13 +173,55 @@ def solve_scalar_slack_qp(
     lam_lo = jnp.where(at_lo & at_up, jnp.maximum(g, zero), lam_lo)
 
     soft_viol = jnp.maximum(jnp.maximum(lower - v, v - upper), zero)
-    status = QPStatus.where(relaxed, QPStatus.relaxed, QPStatus.solved)
-    return QPSolution(
-        z=jnp.stack([v, rho], axis=-1),
-        multipliers=jnp.stack([lam_clf, lam_lo, lam_up], axis=-1),
-        status=status,
-        violation=jnp.where(relaxed, soft_viol, zero),
+    z = jnp.stack([v, rho], axis=-1)
+    multipliers = jnp.stack([lam_clf, lam_lo, lam_up], axis=-1)
+
+    # The status comes from the scaled KKT check of the standard form of the problem actually
+    # solved (psi1 = 0 below the documented threshold; [lo, up] after the relaxation rule). The
+    # closed form is exact, so this only fails on overflow; it is ~50 flops per QP.
+    psi1_used = jnp.where(jnp.abs(psi1) >= _PSI1_TINY, psi1, zero)
+    residual = jnp.vectorize(_standard_form_residual, signature="(),(),(),(),(),(2),(3)->()")(
+        psi0, psi1_used, l, lo, up, z, multipliers
     )
+    invalid = ~(
+        jnp.isfinite(psi0) & jnp.isfinite(psi1) & jnp.isfinite(l) & (l > 0)
+        & ~jnp.isnan(lower) & ~jnp.isnan(upper) & (lower < jnp.inf) & (upper > -jnp.inf)
+        & ~jnp.isnan(hl) & ~jnp.isnan(hu) & (hl < jnp.inf) & (hu > -jnp.inf)
+    )
+    violation = jnp.where(relaxed, soft_viol, zero)
+    finite_out = (
+        jnp.all(jnp.isfinite(z), axis=-1)
+        & jnp.all(jnp.isfinite(multipliers), axis=-1)
+        & jnp.isfinite(violation)
+    )
+    bad = invalid | ~finite_out
+    status = QPStatus.where(
+        invalid,
+        QPStatus.invalid_input,
+        QPStatus.where(
+            finite_out & (residual <= kkt_rtol(dtype)),
+            QPStatus.where(relaxed, QPStatus.relaxed, QPStatus.solved),
+            QPStatus.inaccurate,
+        ),
+    )
+    return QPSolution(
+        z=jnp.where(bad[..., None], 0, z),
+        multipliers=jnp.where(bad[..., None], 0, multipliers),
+        status=status,
+        violation=jnp.where(bad, 0, violation),
+    )
+
+
+def _standard_form_residual(psi0, psi1, l, lo, up, z, multipliers):
+    """`scaled_kkt_residual` of the standard form (rows [CLF, lower, upper]; infinite ends absent)."""
+    zero, one = jnp.zeros_like(psi0), jnp.ones_like(psi0)
+    H = jnp.stack([jnp.stack([2 * one, zero]), jnp.stack([zero, 2 * l])])
+    A = jnp.stack([jnp.stack([psi1, -one]), jnp.stack([-one, zero]), jnp.stack([one, zero])])
+    b = jnp.stack([-psi0, -lo, up])
+    mask = jnp.isfinite(b)
+    A = jnp.where(mask[:, None], A, 0)
+    b = jnp.where(mask, b, 0)
+    return scaled_kkt_residual(H, jnp.zeros_like(z), A, b, mask, z, multipliers)
 
 
 def scalar_slack_standard_form(

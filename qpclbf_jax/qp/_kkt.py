@@ -20,11 +20,11 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
-from .._linalg import backward_sub_t, cholesky_unrolled, forward_sub
+from .._linalg import backward_sub_t, forward_sub
 
 
-def _ldl_core(get_M, get_r, m: int, rtol: float):
-    r"""Unrolled $LDL^\top$ solve on entry getters; shared by both memory layouts below."""
+def _ldl_factor(get_M, m: int, rtol: float):
+    r"""Unrolled $LDL^\top$ factorisation on an entry getter; bad pivots are replaced by 1."""
     one = jnp.ones_like(get_M(0, 0))
     ok = jnp.ones(one.shape, dtype=bool)
     Lf: list[list[Array]] = [[None] * m for _ in range(m)]  # type: ignore[list-item]
@@ -42,6 +42,11 @@ def _ldl_core(get_M, get_r, m: int, rtol: float):
             for p in range(j):
                 s = s - Lf[i][p] * Lf[j][p] * d[p]
             Lf[i][j] = s / d[j]
+    return Lf, d, ok
+
+
+def _ldl_apply(Lf, d, get_r, m: int):
+    r"""Solve with the factors of `_ldl_factor` (forward, diagonal, backward)."""
     yv: list[Array] = [None] * m  # type: ignore[list-item]
     for i in range(m):
         s = get_r(i)
@@ -54,7 +59,13 @@ def _ldl_core(get_M, get_r, m: int, rtol: float):
         for p in range(i + 1, m):
             s = s - Lf[p][i] * x[p]
         x[i] = s
-    return x, ok
+    return x
+
+
+def _ldl_core(get_M, get_r, m: int, rtol: float):
+    r"""Unrolled $LDL^\top$ solve on entry getters; shared by both memory layouts below."""
+    Lf, d, ok = _ldl_factor(get_M, m, rtol)
+    return _ldl_apply(Lf, d, get_r, m), ok
 
 
 def ldl_solve(
@@ -103,14 +114,61 @@ def feas_rtol(dtype) -> float:
     return 10.0 * float(jnp.finfo(dtype).eps) ** 0.5
 
 
+def kkt_rtol(dtype) -> float:
+    r"""Tolerance of the scaled KKT check that grants `solved`: $\varepsilon^{2/3}$.
+
+    3.7e-11 in float64, 2.4e-5 in float32; the residuals it bounds are relative (see
+    `scaled_kkt_residual`), so it holds whatever the magnitudes of the problem.
+    """
+    return float(jnp.finfo(dtype).eps) ** (2 / 3)
+
+
+def hessian_rtol(dtype, n: int) -> float:
+    r"""Relative pivot threshold $n\varepsilon$ below which $H$ is not positive definite in its dtype."""
+    return n * float(jnp.finfo(dtype).eps)
+
+
+def cholesky_checked(
+    H: Float[Array, "n n"], rtol: float
+) -> tuple[list[list[Array]], Bool[Array, ""]]:
+    r"""Unrolled Cholesky factor of $H$ and whether $H$ is positive definite in its dtype.
+
+    The pivot test is $d_j > \texttt{rtol}\cdot H_{jj}$ with $d_j = H_{jj} - \sum_{p<j} L_{jp}^2$:
+    exact for the sign (a non-positive or NaN pivot fails), and relative to the diagonal, so it
+    does not depend on how the variables are scaled. A failed pivot is replaced by 1 *before* the
+    square root, so the factor stays finite (and differentiable) whatever $H$ is; the caller
+    discards the result when the test fails. This is the factorisation the solve needs anyway, so
+    the test costs $n$ comparisons.
+    """
+    n = H.shape[-1]
+    one = jnp.ones_like(H[0, 0])
+    ok = jnp.ones((), dtype=bool)
+    L: list[list[Array]] = [[None] * n for _ in range(n)]  # type: ignore[list-item]
+    for j in range(n):
+        d = H[j, j]
+        for p in range(j):
+            d = d - L[j][p] * L[j][p]
+        okj = d > rtol * H[j, j]
+        ok = ok & okj
+        L[j][j] = jnp.sqrt(jnp.where(okj, d, one))
+        for i in range(j + 1, n):
+            s = H[i, j]
+            for p in range(j):
+                s = s - L[i][p] * L[j][p]
+            L[i][j] = s / L[j][j]
+    return L, ok
+
+
 class Whitened:
     r"""The problem in whitened dual form: $L$, $y = L^{-1}c$, $V = L^{-1}A^\top$, $M$, $r$.
 
-    A plain container (built and consumed inside one trace, never a PyTree leaf).
+    A plain container (built and consumed inside one trace, never a PyTree leaf). `pd` is False
+    when $H$ is not positive definite in its dtype (`cholesky_checked`); every other field is
+    finite then, but meaningless.
     """
 
     def __init__(self, H, c, A, b):
-        self.L = cholesky_unrolled(H)
+        self.L, self.pd = cholesky_checked(H, hessian_rtol(H.dtype, H.shape[0]))
         k = A.shape[0]
         self.y = forward_sub(self.L, c[:, None])[:, 0]
         if k:
@@ -141,6 +199,51 @@ def masked_system(
     return jnp.where(both, M + D[..., :, None] * eye, eye)
 
 
+class ActiveSystem:
+    r"""The factored KKT system of one active set: $(M + \mathrm{diag}\,D)_{SS}$, identity elsewhere.
+
+    Built once; `solve` is the differentiable KKT solve, `refine` one step of iterative
+    refinement on the same factors.
+    """
+
+    def __init__(self, W: Whitened, active: Bool[Array, " k"], D: Float[Array, " k"], rtol: float):
+        self.W = W
+        self.active = jax.lax.stop_gradient(active)
+        self.D = D
+        Mt = masked_system(W.M, D, self.active)
+        self.k = Mt.shape[-1]
+        self.Lf, self.d, self.ok = _ldl_factor(lambda i, j: Mt[i, j], self.k, rtol)
+
+    def _lam(self, r):
+        x = _ldl_apply(self.Lf, self.d, lambda i: r[i], self.k)
+        return jnp.where(self.active, jnp.stack(x), 0)
+
+    def solve(self) -> tuple[Float[Array, " n"], Float[Array, " k"]]:
+        r"""$\lambda_S = (M + D)_{SS}^{-1} r_S$, $\lambda_{\bar S} = 0$, $z = -L^{-\top}(y + V\lambda)$."""
+        lam = self._lam(jnp.where(self.active, self.W.r, 0))
+        return self.W.z_of(lam), lam
+
+    def refine(self, H, c, A, b, z, lam) -> tuple[Float[Array, " n"], Float[Array, " k"]]:
+        r"""One step of iterative refinement of $(z, \lambda)$ on the same active set and factors.
+
+        With the residuals $g = Hz + c + A^\top\lambda$ and $e_S = (Az - b - D\lambda)_S$ (in the
+        original coordinates, where the rounding of the whitening does not hide them) the
+        correction solves the same KKT system with $c \to g$, $b \to -e$:
+        $q = L^{-1}g$, $(M+D)_{SS}\,\delta\lambda_S = e_S - (V^\top q)_S$,
+        $\delta z = -L^{-\top}(q + V\delta\lambda)$. The correction is a constant of the
+        differentiation: the derivative stays that of the active set's KKT system.
+        """
+        sg = jax.lax.stop_gradient
+        H, c, A, b, z0, lam0 = (sg(x) for x in (H, c, A, b, z, lam))
+        W = self.W
+        g = H @ z0 + c + A.T @ lam0
+        e = jnp.where(self.active, A @ z0 - b - sg(self.D) * lam0, 0)
+        q = forward_sub(W.L, g[:, None])[:, 0]
+        dlam = self._lam(jnp.where(self.active, e - sg(W.V).T @ q, 0))
+        dz = backward_sub_t(W.L, -(q + sg(W.V) @ dlam))
+        return z + sg(dz), lam + sg(dlam)
+
+
 def kkt_solve(
     W: Whitened, active: Bool[Array, " k"], D: Float[Array, " k"], rtol: float
 ) -> tuple[Float[Array, " n"], Float[Array, " k"], Bool[Array, ""]]:
@@ -155,11 +258,81 @@ def kkt_solve(
     Returns:
         `(z, lam, ok)` with `ok` False when the active rows are numerically dependent.
     """
-    active = jax.lax.stop_gradient(active)
-    Mt = masked_system(W.M, D, active)
-    lam, ok = ldl_solve(Mt, jnp.where(active, W.r, 0), rtol)
-    lam = jnp.where(active, lam, 0)
-    return W.z_of(lam), lam, ok
+    system = ActiveSystem(W, active, D, rtol)
+    z, lam = system.solve()
+    return z, lam, system.ok
+
+
+def scaled_kkt_residual(
+    H: Float[Array, "n n"],
+    c: Float[Array, " n"],
+    A: Float[Array, "k n"],
+    b: Float[Array, " k"],
+    mask: Bool[Array, " k"],
+    z: Float[Array, " n"],
+    lam: Float[Array, " k"],
+) -> Float[Array, ""]:
+    r"""Scaled KKT residual of $(z, \lambda)$, in $[0, 1]$: $\lesssim n\varepsilon$ for an exact answer.
+
+    Every part is a residual divided by the sum of the magnitudes it is made of (so it does not
+    depend on how rows, variables or the objective are scaled, and a part is 1 only when its
+    terms cancel by chance), with $t_j = (|H||z|)_j + |c_j| + (|A|^\top|\lambda|)_j$ and
+    $s_i = |b_i| + |a_i|(|z| + \zeta)$, $\zeta_j = t_j / H_{jj}$ (the size of a change of $z_j$
+    that moves the gradient by its own magnitude: it keeps a row through $z = 0$, $b_i = 0$
+    from reading its rounding as a 100 % violation, and scales like $z$):
+
+    - primal feasibility $\max_i (Az - b)_i^+ / s_i$ over the rows in `mask`;
+    - stationarity $\max_j |Hz + c + A^\top\lambda|_j / t_j$;
+    - multiplier signs $\max_{\lambda_i < 0} w_i$ with $w_i = |\lambda_i| \max_j |A_{ij}| / t_j$, the
+      share of the stationarity scale that multiplier $i$ takes;
+    - complementarity $\max_{\lambda_i > 0} \min(w_i, |Az - b|_i / s_i)$: a multiplier that
+      matters sits on a tight row.
+
+    Masked rows must hold $A_i = 0$, $b_i = 0$ (as `prepare_problem` leaves them). Vectorised
+    arithmetic on the tiny problem, $O(n^2 + nk)$; it is a status test, not differentiated.
+    """
+    sg = jax.lax.stop_gradient
+    H, c, A, b, z, lam = (sg(x) for x in (H, c, A, b, z, lam))
+    tiny = jnp.finfo(z.dtype).tiny
+    lam = jnp.where(mask, lam, 0)
+    absA, absz = jnp.abs(A), jnp.abs(z)
+    g = H @ z + c + A.T @ lam
+    t = jnp.maximum(jnp.abs(H) @ absz + jnp.abs(c) + absA.T @ jnp.abs(lam), tiny)
+    zeta = t / jnp.maximum(jnp.abs(jnp.diagonal(H)), tiny)
+    res = A @ z - b
+    s = jnp.maximum(jnp.abs(b) + absA @ (absz + zeta), tiny)
+    zero = jnp.zeros((), z.dtype)
+    primal = jnp.max(jnp.where(mask, jnp.maximum(res, 0) / s, 0), initial=zero)
+    stat = jnp.max(jnp.abs(g) / t, initial=zero)
+    share = jnp.abs(lam) * jnp.max(absA / t[None, :], axis=1, initial=zero)
+    sign = jnp.max(jnp.where(lam < 0, share, 0), initial=zero)
+    comp = jnp.max(jnp.where(lam > 0, jnp.minimum(share, jnp.abs(res) / s), 0), initial=zero)
+    out = jnp.maximum(jnp.maximum(primal, stat), jnp.maximum(sign, comp))
+    # A NaN anywhere (an overflow) must read as a failed check, never as a pass.
+    return jnp.where(jnp.isnan(out), jnp.ones_like(out), out)
+
+
+def farkas_certified(
+    A: Float[Array, "k n"],
+    b: Float[Array, " k"],
+    mask: Bool[Array, " k"],
+    y: Float[Array, " k"],
+    rtol_rows: float,
+    rtol_gap: float,
+) -> Bool[Array, ""]:
+    r"""Whether $y$ certifies that $Az \le b$ (rows in `mask`) has no solution (Farkas' lemma).
+
+    $y \ge 0$ with $A^\top y = 0$ and $b^\top y < 0$ proves infeasibility: every feasible $z$ would
+    give $0 = y^\top A z \le b^\top y < 0$. Checked in the original coordinates, componentwise
+    relative to the magnitudes that cancel: $|A^\top y|_j \le$ `rtol_rows` $(|A|^\top y)_j$ and
+    $b^\top y < -$`rtol_gap` $|b|^\top y$. Both are invariant to the scaling of rows and variables.
+    """
+    sg = jax.lax.stop_gradient
+    A, b, y = sg(A), sg(b), sg(y)
+    y = jnp.where(mask, jnp.maximum(y, 0), 0)
+    rows_ok = jnp.all(jnp.abs(A.T @ y) <= rtol_rows * (jnp.abs(A).T @ y))
+    gap_ok = b @ y < -rtol_gap * (jnp.abs(b) @ y)
+    return rows_ok & gap_ok & jnp.any(y > 0)
 
 
 def kkt_score(

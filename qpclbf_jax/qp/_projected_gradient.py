@@ -6,9 +6,18 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
 from .._misc import as_float
-from ._active_set import elastic_newton, finish
-from ._base import AbstractQPSolver, QPSolution, QPStatus, prepare_problem
-from ._kkt import Whitened, feas_rtol, kkt_score, kkt_solve, pivot_rtol, residual_scale
+from ._active_set import _solve_unconstrained, elastic_newton, finish
+from ._base import AbstractQPSolver, QPSolution, guard_solution, prepare_problem
+from ._kkt import (
+    ActiveSystem,
+    Whitened,
+    farkas_certified,
+    feas_rtol,
+    kkt_rtol,
+    pivot_rtol,
+    residual_scale,
+    scaled_kkt_residual,
+)
 
 
 class ProjectedGradientQP(AbstractQPSolver):
@@ -24,13 +33,18 @@ class ProjectedGradientQP(AbstractQPSolver):
     gradients are the exact ones of the solution map. The cost per step is $O(k^2)$, independent
     of the number of subsets, which is what makes it the path for larger problems.
 
-    **Status.** `solved` when the polished point satisfies the KKT conditions to the tolerance
-    of `ActiveSetQP`. Otherwise, if the last dual step is a Farkas certificate of infeasibility
-    ($\delta = \lambda_T - \lambda_{T/2}$, at least a quarter of $\lVert\lambda_T\rVert_\infty$, with $\lVert A^\top\delta\rVert$ small and
-    $b^\top\delta < 0$, the test of OSQP), the elastic relaxation of `ActiveSetQP`
-    ($\min \tfrac12 z^\top Hz + c^\top z + \tfrac w2\lVert s\rVert^2$ s.t. $Az - s \le b$) is solved
-    exactly and the status is `relaxed`; else the polished point (or the last iterate, when the
-    polished set is singular) is returned with status `max_iter`.
+    **Status.** `solved` when the polished point (or its one refinement step) passes the scaled
+    KKT check of `ActiveSetQP` (`scaled_kkt_residual` at most `kkt_rtol`), whatever the
+    iteration count. Otherwise, if the dual drift $\delta = \lambda_T - \lambda_{T/2}$ (at least a
+    quarter of $\lVert\lambda_T\rVert_\infty$) is a Farkas certificate of infeasibility checked in
+    the original coordinates ($|A^\top\delta^+|_j \le$ `infeas_tol` $(|A|^\top\delta^+)_j$ and
+    $b^\top\delta^+ < -$`infeas_tol` $|b|^\top\delta^+$, `farkas_certified`), the elastic relaxation
+    of `ActiveSetQP` ($\min \tfrac12 z^\top Hz + c^\top z + \tfrac w2\lVert s\rVert^2$ s.t.
+    $Az - s \le b$) is solved exactly and the status is `relaxed`; else the polished point is
+    returned with status `max_iter`. Non-finite data or a non-PD $H$ give `invalid_input` and
+    zeros, as in `ActiveSetQP`. At a weakly active row the derivative is that of the set the
+    dual iterate identified ($\lambda_i > 0$ after `num_iters` steps), deterministic but not
+    tied to one side as `ActiveSetQP`'s is.
 
     Attributes:
         num_iters: Number of dual projected-gradient steps (static).
@@ -68,20 +82,19 @@ class ProjectedGradientQP(AbstractQPSolver):
             row_mask: `False` where a row does not exist; `None` means every row exists.
 
         Returns:
-            A `QPSolution` with status `solved`, `relaxed` or `max_iter`.
+            A `QPSolution` with status `solved`, `relaxed`, `max_iter`, `inaccurate` or
+            `invalid_input`; always finite.
 
         Raises:
             ValueError: If a shape does not fit the problem form (checked before tracing).
         """
-        H, c, A, b, mask = prepare_problem(H, c, A, b, row_mask)
+        H, c, A, b, mask, finite = prepare_problem(H, c, A, b, row_mask)
         dtype = H.dtype
         k = A.shape[0]
         W = Whitened(H, c, A, b)
+        invalid = ~finite | ~W.pd
         if k == 0:
-            z = W.z_of(jnp.zeros((0,), dtype))
-            return QPSolution(
-                z, jnp.zeros((0,), dtype), QPStatus.solved, jnp.zeros((), dtype)
-            )
+            return guard_solution(_solve_unconstrained(W, H, c, dtype), invalid)
         w = jnp.asarray(self.relax_weight, dtype=dtype)
         rtol = pivot_rtol(dtype)
         sg = jax.lax.stop_gradient
@@ -89,45 +102,47 @@ class ProjectedGradientQP(AbstractQPSolver):
         tol = feas_rtol(dtype) * residual_scale(r, mask)
         lam, lam_half = _fista(M, r, mask, self.num_iters)
 
+        # The polish on the identified set, judged by the same scaled KKT check as ActiveSetQP
+        # (not by the iteration count): a degenerate set (duplicate rows sharing a multiplier)
+        # gives a singular system whose failed pivots are replaced, which still yields the exact
+        # point, and the check says so.
         active = mask & (lam > 0)
         zeros = jnp.zeros((k,), dtype)
-        _, lam_pol, ok = kkt_solve(W, active, zeros, rtol)
-        lam_pol = sg(lam_pol)
-        solved = ok & (kkt_score(M, zeros, r, mask, active, lam_pol) <= tol)
+        polish = ActiveSystem(W, active, zeros, rtol)
+        z0, lam0 = polish.solve()
+        z1, lam1 = polish.refine(H, c, A, b, z0, lam0)
+        kkt_tol = kkt_rtol(dtype)
+        passed = (
+            jnp.minimum(
+                scaled_kkt_residual(H, c, A, b, mask, z0, lam0),
+                scaled_kkt_residual(H, c, A, b, mask, z1, lam1),
+            )
+            <= kkt_tol
+        )
 
-        # Farkas certificate (OSQP's primal infeasibility test) on the dual drift over the second
-        # half of the budget. On an infeasible QP the dual iterates diverge linearly, so the drift
-        # is about half of |lambda_T|; requiring that rules out a merely slow convergence.
+        # Infeasibility: the dual drift over the second half of the budget (on an infeasible QP
+        # the dual iterates diverge linearly, so the drift is about half of |lambda_T|; requiring
+        # that rules out a merely slow convergence), checked as a Farkas certificate in the
+        # original coordinates.
         delta = lam - lam_half
         dn = jnp.max(jnp.abs(delta))
-        drifting = dn >= 0.25 * jnp.max(jnp.abs(lam))
-        At_delta = jnp.sqrt(jnp.maximum(delta @ M @ delta, 0))  # = ||L^{-1} A^T delta||
-        Vn = jnp.sqrt(jnp.max(jnp.where(mask, jnp.diagonal(M), 0)))
-        bt_delta = -(r @ delta)  # b^T delta when A^T delta = 0 (r = A z_u - b)
-        b_scale = 1 + jnp.max(jnp.where(mask, jnp.abs(r), 0))
+        drifting = (dn > 0) & (dn >= 0.25 * jnp.max(jnp.abs(lam)))
         infeasible = (
-            (~solved)
-            & (dn > 0)
+            (~passed)
+            & (~invalid)
             & drifting
-            & (At_delta <= self.infeas_tol * Vn * dn)
-            & (bt_delta <= -self.infeas_tol * b_scale * dn)
+            & farkas_certified(A, b, mask, delta, self.infeas_tol, self.infeas_tol)
         )
         active_relax, converged = elastic_newton(
             W, b, mask, w, ~infeasible, self.max_relax_iter, rtol, tol
         )
+        # exact_converged=False: a polished point that fails the check is `max_iter` (the budget
+        # did not identify the active set).
         sol = finish(
-            W, A, b, mask, w, ~infeasible, active, active_relax, converged, rtol
+            W, H, c, A, b, mask, w, ~infeasible, active, active_relax, converged,
+            jnp.array(True), jnp.array(False), rtol,
         )
-        # finish() calls a non-relaxed result `solved`; it is only that when the polish passed.
-        status = QPStatus.where(solved | infeasible, sol.status, QPStatus.max_iter)
-        # A singular polished set (degenerate rows) gives no usable z: fall back to the iterate.
-        z_iter = W.z_of(jnp.where(mask, lam, 0))
-        use_iter = (~solved) & (~infeasible) & (~ok)
-        z = jnp.where(use_iter, z_iter, sol.z)
-        mult = jnp.where(use_iter, jnp.where(mask, lam, 0), sol.multipliers)
-        viol_any = jnp.maximum(jnp.max(jnp.where(mask, A @ z - b, 0), initial=0), 0)
-        viol = jnp.where(solved, jnp.zeros_like(w), viol_any)
-        return QPSolution(z, mult, status, viol)
+        return guard_solution(sol, invalid)
 
 
 def _fista(

@@ -50,7 +50,7 @@ def _gi_native(V, y, M, b, mask, tol, max_iter: int, rtol: float):
     Vnorm = jnp.sqrt(_usum(V * V, 0))  # |V_i| = |a_i|_{H^{-1}}, (k, *B)
 
     def body(carry):
-        u, lam_s, used, srow, Vs, p, lam_p, done, infeasible, it = carry
+        u, lam_s, used, srow, Vs, p, lam_p, done, infeasible, cert, it = carry
         stopped = done | infeasible
         Vtu = V * u[:, None]
         res = _usum(Vtu, 0) - b  # (A z - b), (k, *B)
@@ -88,6 +88,13 @@ def _gi_native(V, y, M, b, mask, tol, max_iter: int, rtol: float):
         infeasible_now = (~stopped) & (~done_now) & dependent & ~jnp.any(blocks, axis=0)
         full = t_full <= t_part
         stop = stopped | done_now | infeasible_now
+        # The Farkas vector of an infeasibility: a_p = A_S^T dlam with dlam <= 0 (nothing blocks),
+        # so y = e_p - dlam_S >= 0 has A^T y = 0 and b^T y = b_p - a_p^T z < 0. The caller checks
+        # it in the original coordinates (the test above is in the H^{-1} metric).
+        cert_now = jnp.where(e_p, one, zero) - functools.reduce(
+            jnp.add, [jnp.where(used[s][None] & (srow[s][None] == rows), dlam[s][None], 0) for s in range(m)]
+        )
+        cert = jnp.where(infeasible_now[None], cert_now, cert)
         t = jnp.where(stop, zero, jnp.where(full, t_full, t_part))
         u_new = u + jnp.where(dependent, zero, t)[None] * du
         lam_s_new = jnp.where(used, lam_s - t[None] * dlam, lam_s)
@@ -111,11 +118,12 @@ def _gi_native(V, y, M, b, mask, tol, max_iter: int, rtol: float):
             jnp.where(stop, lam_p, lam_p_new),
             done | done_now,
             infeasible | infeasible_now,
+            cert,
             it + 1,
         )
 
     def cond(carry):
-        *_, done, infeasible, it = carry
+        *_, done, infeasible, _, it = carry
         return jnp.any(~(done | infeasible)) & (it < max_iter)
 
     init = (
@@ -128,14 +136,15 @@ def _gi_native(V, y, M, b, mask, tol, max_iter: int, rtol: float):
         zero,
         jnp.zeros(bshape, bool),
         jnp.zeros(bshape, bool),
+        jnp.zeros((k,) + bshape, V.dtype),
         jnp.array(0),
     )
     out = jax.lax.while_loop(cond, body, init)
-    _, _, used, srow, _, _, _, done, infeasible, _ = out
-    S = functools.reduce(
-        jnp.logical_or, [used[s][None] & (srow[s][None] == rows) for s in range(m)]
-    )
-    return S, ~infeasible, done | infeasible
+    _, lam_s, used, srow, _, _, _, done, infeasible, cert, _ = out
+    in_slot = [used[s][None] & (srow[s][None] == rows) for s in range(m)]
+    S = functools.reduce(jnp.logical_or, in_slot)
+    lam_rows = functools.reduce(jnp.add, [jnp.where(in_slot[s], lam_s[s][None], 0) for s in range(m)])
+    return S, ~infeasible, done | infeasible, lam_rows, cert
 
 
 @functools.cache
@@ -156,7 +165,7 @@ def _gi_select(max_iter: int, rtol: float):
             for x, batched in zip((V, y, M, b, mask, tol), in_batched, strict=True)
         ]
         out = _gi_native(*args, max_iter, rtol)
-        return tuple(jnp.moveaxis(o, -1, 0) for o in out), (True, True, True)
+        return tuple(jnp.moveaxis(o, -1, 0) for o in out), (True,) * len(out)
 
     return select
 
@@ -170,7 +179,9 @@ def dual_active_set(
     tol: Float[Array, ""],
     max_iter: int,
     rtol: float,
-) -> tuple[Bool[Array, " k"], Bool[Array, ""], Bool[Array, ""]]:
+) -> tuple[
+    Bool[Array, " k"], Bool[Array, ""], Bool[Array, ""], Float[Array, " k"], Float[Array, " k"]
+]:
     r"""Optimal active set by the dual method of Goldfarb and Idnani (finite, exact).
 
     Works in the whitened coordinates $u = L^\top z$ (so $H = I$, $Az = V^\top u$). It starts
@@ -189,7 +200,10 @@ def dual_active_set(
     All inputs must be constants of the differentiation (`jax.lax.stop_gradient`).
 
     Returns:
-        `(active, feasible, converged)`; `converged` is False when `max_iter` steps did not suffice.
+        `(active, feasible, converged, multipliers, certificate)`; `converged` is False when
+        `max_iter` steps did not suffice; `multipliers` are the method's own ($\lambda_S$, zero
+        elsewhere); `certificate` is the Farkas vector $y \ge 0$ of the infeasibility (zero when
+        feasible).
 
     References:
         D. Goldfarb, A. Idnani, "A numerically stable dual method for solving strictly convex
