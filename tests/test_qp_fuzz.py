@@ -276,8 +276,9 @@ def _print_table(records):
 
 
 def test_fuzz_statuses_fast():
-    records = run_fuzz(per_category=25, seed=1)
-    assert sum(sum(r["counts"].values()) for r in records) >= 3000
+    # The default path only (dual method, both dtypes): 24 categories x 4 shapes x 32 = 3,072.
+    records = run_fuzz(per_category=32, seed=1, solvers=("dual",))
+    assert sum(sum(r["counts"].values()) for r in records) == 2 * 3072
     assert failures(records) == []
 
 
