@@ -196,11 +196,12 @@ def _solve(solver_name, H, c, A, b):
     return _JITTED[key](H, c, A, b)
 
 
-def run_fuzz(per_category, seed=0, solvers=("dual", "enumerate", "pg"), dtypes=(np.float64, np.float32)):
+def run_fuzz(per_category, seed=0, solvers=("dual", "enumerate", "pg"), dtypes=(np.float64, np.float32),
+             shapes=SHAPES):
     """Solve every category at every shape; return one record per (solver, dtype, shape, category)."""
     rng = np.random.default_rng(seed)
     records = []
-    for n, k in SHAPES:
+    for n, k in shapes:
         problems = {name: _category(name, rng, per_category, n, k) for name in CATEGORIES}
         # One compilation per (solver, shape, dtype): all categories go in one batch.
         names = list(problems)
@@ -276,8 +277,9 @@ def _print_table(records):
 
 
 def test_fuzz_statuses_fast():
-    # The default path only (dual method, both dtypes): 24 categories x 4 shapes x 32 = 3,072.
-    records = run_fuzz(per_category=32, seed=1, solvers=("dual",))
+    # The default path (dual method) in both dtypes at one shape, so it compiles twice:
+    # 24 categories x 128 = 3,072 problems per dtype.
+    records = run_fuzz(per_category=128, seed=1, solvers=("dual",), shapes=[(3, 5)])
     assert sum(sum(r["counts"].values()) for r in records) == 2 * 3072
     assert failures(records) == []
 
@@ -294,7 +296,7 @@ if __name__ == "__main__":
     jax.config.update("jax_enable_x64", True)
     per = int(sys.argv[1]) if len(sys.argv) > 1 else 100
     chosen = tuple(sys.argv[2].split(",")) if len(sys.argv) > 2 else ("dual", "enumerate", "pg")
-    recs = run_fuzz(per, solvers=chosen)
+    recs = run_fuzz(per, seed=2, solvers=chosen)  # seed 2: the slow test's problems at 1050
     _print_table(recs)
     for f in failures(recs):
         print("FAIL", f)

@@ -91,7 +91,7 @@ def _gi_native(V, y, M, b, mask, tol, max_iter: int, rtol: float):
         # The Farkas vector of an infeasibility: a_p = A_S^T dlam with dlam <= 0 (nothing blocks),
         # so y = e_p - dlam_S >= 0 has A^T y = 0 and b^T y = b_p - a_p^T z < 0. The caller checks
         # it in the original coordinates (the test above is in the H^{-1} metric).
-        cert_now = jnp.where(e_p, one, zero) - functools.reduce(
+        cert_now = jnp.where(e_p, one[None], zero[None]) - functools.reduce(
             jnp.add, [jnp.where(used[s][None] & (srow[s][None] == rows), dlam[s][None], 0) for s in range(m)]
         )
         cert = jnp.where(infeasible_now[None], cert_now, cert)
