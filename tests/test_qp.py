@@ -876,7 +876,8 @@ def test_scaled_kkt_residual_flags_each_condition():
     assert res(z + [1e-6, 0], lam) > 1e-7  # primal infeasible
     assert res(z, lam + [1e-6, 0]) > 1e-7  # stationarity
     assert res(z, [1.0, -1e-6]) > 1e-7  # sign (and stationarity)
-    assert res([0.4, 1.0], [1.0, 0.0]) > 1e-2  # a multiplier on a slack row
+    # Complementarity alone: the same stationary, feasible (z, lam) with row 0 loosened by 0.1.
+    assert float(scaled_kkt_residual(H, c, A, np.array([0.6, 2.0]), mask, jnp.asarray(z), jnp.asarray(lam))) > 1e-2
     # Scale-invariant: the same problem with rows x1e8 and variables x1e-8 gives the same residual.
     d, e = np.array([1e-8, 1e5]), np.array([1e8, 1e-3])
     Hs, cs, As, bs = H / np.outer(d, d), c / d, e[:, None] * A / d[None, :], e * b
