@@ -25,3 +25,15 @@ def test_readme_quickstart_has_exactly_two_commands():
     assert len(lines) == 2
     ci = (README.parent / ".ci" / "run").read_text()
     assert lines[1] in ci  # CI runs command (b) verbatim
+
+
+def test_readme_bring_your_own_system_runs(capsys):
+    text = README.read_text()
+    section = text[text.index("## Bring your own system"):text.index("## Reproduce the thesis")]
+    block = re.search(r"```python\n(.*?)```", section, re.S).group(1)
+    exec(compile(block, "README.md", "exec"), {})
+    lines = capsys.readouterr().out.strip().splitlines()
+    peaks = [float(v) for v in lines[0].strip("[]").split()]
+    assert len(peaks) == 3 and all(p <= 1.0 + 1e-6 for p in peaks)  # the wall at 1 m holds for every true mass
+    grads = [float(v) for v in lines[1].strip("[]").split()]
+    assert len(grads) == 2 and all(abs(g) > 0 for g in grads)
