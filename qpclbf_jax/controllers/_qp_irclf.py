@@ -13,6 +13,18 @@ Per sample $t_k$ (spec §4.7), with measured $(q_k, \dot q_k)$:
 7. $K_r$ by (3.34) (Euler) and $\hat\Upsilon$ by the semi-implicit CL step (3.39);
 8. every `record_every` samples a new fixed point is started (one pending at a time, spec §3.2).
 
+Options beyond the literal thesis (static fields, literal reading by default):
+
+- `recording="prediction_error"`: a finished point enters the stack's novelty test only if its prediction error
+  against the current estimate, $\lVert\tilde\Psi_i\hat\Upsilon - T_i\rVert$, is within `record_outlier_factor`
+  times a running RMS of the earlier candidates' errors (`laws.PredictionErrorGate`). Remark 16 wants the stack
+  to hold informative points *of the undisturbed model*; the literal novelty test ("sufficiently different from the
+  last point") admits exactly the points recorded during a push, whose targets carry $Bd_a$.
+- `u_loop="exact"`: solve the algebraic loop of $\hat U$ (spec Ch.3 §4.1) instead of using $u_{k-1}$:
+  $u^* = (B_0 + \mathrm{diag}\,\Delta\hat B)^{-1}(\ddot q_a^d - v_{opt} - Y\hat\vartheta)$, with
+  $\lvert b_{0,i} + \Delta\hat B_i\rvert \ge$ `EXACT_LOOP_GUARD` $\lvert b_{0,i}\rvert$ (same sign as $b_{0,i}$); the bound rows of
+  (3.41) then use $\hat B = B_0 + \mathrm{diag}\,\Delta\hat B$, so they still bound the applied $u^*$.
+
 All controller states are discrete (`ActiveSpaceState`): the CL term is too stiff for an explicit
 integrator at 1 ms (spec §4.5), and the thesis's laws run at the sample rate.
 
@@ -29,7 +41,7 @@ from .._misc import as_float
 from ..certificates import QuadraticCLF, rclf_row, robust_term_norm
 from ..estimators import KinematicKalmanFilter
 from ..estimators._kalman import SmootherState
-from ..laws import HistoryStack
+from ..laws import HistoryStack, PredictionErrorGate
 from ..laws._concurrent_learning import ConcurrentLearning
 from ..laws._robust_gain import AdaptiveRobustGain
 from ..plants._underactuated import AbstractUnderactuatedPlant
@@ -42,6 +54,11 @@ from ._base import AbstractController, Diagnostics
 # under vmap, where the dual method's loop runs until the slowest member of the batch has finished.
 # (Built where it is used, not at import: an array made at import would start JAX's backend.)
 _QP_METHOD = "enumerate"
+
+RECORDING_RULES = ("novelty", "prediction_error")
+U_LOOPS = ("previous", "exact")
+# |b0 + ΔB̂| is kept >= this fraction of |b0| in the exact U loop (spec §4.1's guard ε, relative to B0).
+EXACT_LOOP_GUARD = 0.1
 
 
 class ActiveSpaceState(eqx.Module):
@@ -57,6 +74,7 @@ class ActiveSpaceState(eqx.Module):
         v_ad: The adaptive term used at this sample ($\hat\xi$).
         acceleration: The filtered $\hat{\ddot q}$ at this sample.
         step: Sample counter.
+        gate: Running prediction-error scale of the `recording="prediction_error"` rule (unused otherwise).
     """
 
     smoother: SmootherState
@@ -68,6 +86,20 @@ class ActiveSpaceState(eqx.Module):
     v_ad: Float[Array, " na"]
     acceleration: Float[Array, " n"]
     step: Int[Array, ""]
+    gate: PredictionErrorGate
+
+
+def check_recording(owner: str, recording, factor, rate):
+    """Boundary validation of the recording-rule fields (ValueError naming the field)."""
+    if recording not in RECORDING_RULES:
+        raise ValueError(f"{owner}.recording must be one of {RECORDING_RULES}, got {recording!r}.")
+    try:
+        if not float(factor) > 0:
+            raise ValueError(f"{owner}.record_outlier_factor must be > 0, got {float(factor)}.")
+        if not 0 < float(rate) <= 1:
+            raise ValueError(f"{owner}.record_scale_rate must be in (0, 1], got {float(rate)}.")
+    except TypeError:  # traced
+        pass
 
 
 def check_common(owner: str, model, clf, reference, u_min, u_max, slack_weight, bound_slack_weight, dt):
@@ -115,7 +147,7 @@ def initial_state(ctrl, t0, x0, estimate0, robust_gain0, regressor_shape) -> tup
         u_prev=jnp.zeros((na,), dtype), estimate=jnp.asarray(estimate0, dtype),
         robust_gain=jnp.asarray(robust_gain0, dtype), stack=HistoryStack.empty(ctrl.capacity, regressor_shape, dtype),
         pending_u=jnp.zeros((na,), dtype), v_ad=jnp.zeros((na,), dtype), acceleration=jnp.zeros((n,), dtype),
-        step=jnp.asarray(0, jnp.int32),
+        step=jnp.asarray(0, jnp.int32), gate=PredictionErrorGate.empty(dtype),
     )
     return (), state
 
@@ -144,24 +176,38 @@ def active_space_sample(ctrl, kind: str, adaptive_gain: bool, t, x, state: Activ
     begin = start & ~state.smoother.active
     smoother, done, smoothed, filtered = ctrl.estimator.smoother_update(state.smoother, q, qdot, jnp.asarray(start))
     qddot_hat = filtered[:, 2]
-    stack = state.stack
+    stack, gate = state.stack, state.gate
     if learning:
         qs, qds, qdds = smoothed[:, 0], smoothed[:, 1], smoothed[:, 2]
         psi_j = _regressor(model, kind, qs, qds, qdds, state.pending_u)
         target_j = qdds[l:] - b0 * state.pending_u
+        offer = done
+        if getattr(ctrl, "recording", "novelty") == "prediction_error":
+            # One residual per finished point, against the estimate the controller holds now.
+            gate, consistent = gate.test(psi_j @ state.estimate - target_j, ctrl.record_outlier_factor,
+                                         ctrl.record_scale_rate, done)
+            offer = done & consistent
         # Scale-free novelty ‖ψ_c − ψ_L‖/‖ψ_c‖ ≥ ε (spec §4.5) expressed in the shared stack's test
         # ‖ψ_c − ψ_L‖²/‖ψ_c‖ ≥ threshold, with threshold = ε²‖ψ_c‖.
         threshold = ctrl.record_threshold**2 * jnp.linalg.norm(jax.lax.stop_gradient(psi_j))
-        stack = jax.lax.cond(done, lambda s: s.record(psi_j, target_j, threshold, True)[0], lambda s: s, stack)
+        stack = jax.lax.cond(offer, lambda s: s.record(psi_j, target_j, threshold, True)[0], lambda s: s, stack)
 
     # 2. Error state, e = q_a^d − q_a (§3.4.2 B).
     ref, ref_dot, ref_ddot = ctrl.reference.derivatives(t, 2)
     e, edot = ref - q[l:], ref_dot - qdot[l:]
     zeta = jnp.concatenate([e, edot])
 
-    # 3. Adaptive term with the previous applied input.
-    psi_hat = _regressor(model, kind, q, qdot, qddot_hat, state.u_prev)
-    v_ad = psi_hat @ state.estimate
+    # 3. Adaptive term with the previous applied input, or (exact U loop) its input-free part Yϑ̂ and B̂ = B0 + ΔB̂.
+    exact_loop = getattr(ctrl, "u_loop", "previous") == "exact"
+    if exact_loop:
+        v_ad = _regressor(model, kind, q, qdot, qddot_hat, jnp.zeros_like(state.u_prev)) @ state.estimate
+        b_hat = b0 + state.estimate[-na:]
+        sign = jnp.sign(b0)
+        b_lin = sign * jnp.maximum(sign * b_hat, EXACT_LOOP_GUARD * jnp.abs(b0))
+    else:
+        psi_hat = _regressor(model, kind, q, qdot, qddot_hat, state.u_prev)
+        v_ad = psi_hat @ state.estimate
+        b_lin = b0
 
     # 4. IRCLF row: R = K_r‖ζᵀPE‖ = (K_r/2)‖L_EV‖ (3.28), spec §10 item 20.
     clf = ctrl.clf
@@ -180,13 +226,16 @@ def active_space_sample(ctrl, kind: str, adaptive_gain: bool, t, x, state: Activ
         jnp.concatenate([zc, -I, I], axis=1),
         jnp.concatenate([zc, -I, -I], axis=1),
     ])
-    b = jnp.concatenate([-psi0[None], ref_ddot - v_ad - b0 * ctrl.u_min, -ref_ddot + v_ad + b0 * ctrl.u_max])
+    b = jnp.concatenate([-psi0[None], ref_ddot - v_ad - b_lin * ctrl.u_min, -ref_ddot + v_ad + b_lin * ctrl.u_max])
     solution = solve_qp(H, jnp.zeros((1 + 2 * na,), dtype), A, b, solver=ActiveSetQP(method=_QP_METHOD))
     h_rclf, v_opt = solution.z[0], solution.z[1 + na:]
 
     # 6. Control law (3.17) and saturation (3.3).
-    u_star = (ref_ddot - v_opt - v_ad) / b0
+    u_star = (ref_ddot - v_opt - v_ad) / b_lin
     u = jnp.clip(u_star, ctrl.u_min, ctrl.u_max)
+    if exact_loop:  # Ψ̂ with this sample's input: ξ̂ and the instantaneous CL term see the loop solved
+        psi_hat = _regressor(model, kind, q, qdot, qddot_hat, u)
+        v_ad = psi_hat @ state.estimate
 
     # 7. Adaptation: ζᵀPE = L_EV/2.
     zPE = 0.5 * LEV
@@ -202,7 +251,7 @@ def active_space_sample(ctrl, kind: str, adaptive_gain: bool, t, x, state: Activ
     new_state = ActiveSpaceState(
         smoother=smoother, u_prev=u, estimate=estimate_new, robust_gain=Kr_new, stack=stack,
         pending_u=jnp.where(begin, u, state.pending_u), v_ad=v_ad, acceleration=qddot_hat,
-        step=state.step + 1,
+        step=state.step + 1, gate=gate,
     )
     limit = jnp.maximum(jnp.abs(ctrl.u_min), jnp.abs(ctrl.u_max)).astype(dtype)
     diag = Diagnostics(
@@ -228,8 +277,12 @@ class QPIRCLF(AbstractController):
         bound_slack_weight: $l_{cont}$.
         dt: Control period (the laws' step).
         record_threshold: $\varepsilon_{rec}$ of the relative novelty test (spec §9 #17).
+        record_outlier_factor: $\kappa$ of the `prediction_error` rule (a candidate passes with error $\le\kappa s$).
+        record_scale_rate: $\lambda$ of the running error scale $s^2$ of that rule.
         record_every: Samples between recording candidates (static).
         capacity: History-stack size $m$ (static).
+        recording: `"novelty"` (Remark 16 as written) or `"prediction_error"` (module docstring) (static).
+        u_loop: `"previous"` ($\hat U = \mathrm{diag}(u_{k-1})$, spec §9 #20) or `"exact"` (module docstring) (static).
     """
 
     reference: AbstractReference
@@ -244,12 +297,19 @@ class QPIRCLF(AbstractController):
     bound_slack_weight: Float[Array, ""] = eqx.field(converter=as_float, default=1.0)
     dt: Float[Array, ""] = eqx.field(converter=as_float, default=1e-3)
     record_threshold: Float[Array, ""] = eqx.field(converter=as_float, default=0.1)
+    record_outlier_factor: Float[Array, ""] = eqx.field(converter=as_float, default=4.0)
+    record_scale_rate: Float[Array, ""] = eqx.field(converter=as_float, default=0.05)
     record_every: int = eqx.field(static=True, default=10)
     capacity: int = eqx.field(static=True, default=31)
+    recording: str = eqx.field(static=True, default="novelty")
+    u_loop: str = eqx.field(static=True, default="previous")
 
     def __check_init__(self):
         check_common("QPIRCLF", self.model, self.clf, self.reference, self.u_min, self.u_max, self.slack_weight,
                      self.bound_slack_weight, self.dt)
+        check_recording("QPIRCLF", self.recording, self.record_outlier_factor, self.record_scale_rate)
+        if self.u_loop not in U_LOOPS:
+            raise ValueError(f"QPIRCLF.u_loop must be one of {U_LOOPS}, got {self.u_loop!r}.")
         p = self.model.parameters().shape[0] + self.model.num_active
         for name in ("eta_instant", "eta_history"):
             if getattr(self.learning, name).shape not in ((), (p,)):

@@ -19,7 +19,7 @@ from ..laws._concurrent_learning import ConcurrentLearning
 from ..plants._underactuated import AbstractUnderactuatedPlant
 from ..sim._signals import AbstractReference
 from ._base import AbstractController
-from ._qp_irclf import active_space_sample, check_common, initial_state
+from ._qp_irclf import active_space_sample, check_common, check_recording, initial_state
 
 
 def _check_gain(owner, value):
@@ -37,7 +37,7 @@ class AdaptiveQPRCLF(AbstractController):
 
     Attributes:
         reference, model, clf, estimator, u_min, u_max, slack_weight, bound_slack_weight, dt,
-        record_threshold, record_every, capacity: as in `QPIRCLF`.
+        record_threshold, record_outlier_factor, record_scale_rate, record_every, capacity, recording: as in `QPIRCLF`.
         robust_gain: Constant $K_r \ge 0$.
         learning: CL gains on $\vartheta$ (shape `()` or `(r,)`).
     """
@@ -54,12 +54,16 @@ class AdaptiveQPRCLF(AbstractController):
     bound_slack_weight: Float[Array, ""] = eqx.field(converter=as_float, default=1.0)
     dt: Float[Array, ""] = eqx.field(converter=as_float, default=1e-3)
     record_threshold: Float[Array, ""] = eqx.field(converter=as_float, default=0.1)
+    record_outlier_factor: Float[Array, ""] = eqx.field(converter=as_float, default=4.0)
+    record_scale_rate: Float[Array, ""] = eqx.field(converter=as_float, default=0.05)
     record_every: int = eqx.field(static=True, default=10)
     capacity: int = eqx.field(static=True, default=31)
+    recording: str = eqx.field(static=True, default="novelty")
 
     def __check_init__(self):
         check_common("AdaptiveQPRCLF", self.model, self.clf, self.reference, self.u_min, self.u_max,
                      self.slack_weight, self.bound_slack_weight, self.dt)
+        check_recording("AdaptiveQPRCLF", self.recording, self.record_outlier_factor, self.record_scale_rate)
         _check_gain("AdaptiveQPRCLF", self.robust_gain)
         r = self.model.parameters().shape[0]
         for name in ("eta_instant", "eta_history"):

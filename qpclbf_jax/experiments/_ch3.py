@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._compile import filter_jit
-from ..controllers._qp_irclf import QPIRCLF, error_state_clf
+from ..controllers._qp_irclf import QPIRCLF, RECORDING_RULES, U_LOOPS, error_state_clf
 from ..controllers._qp_rclf_ch3 import QPRCLF, AdaptiveQPRCLF
 from ..estimators import KinematicKalmanFilter
 from ..laws._concurrent_learning import ConcurrentLearning
@@ -92,7 +92,13 @@ _LEARNING = {
     "eta2": Field("vector", None, nonnegative=True, doc="eta_2 diagonal"),
     "capacity": Field("int", 31, positive=True), "record_every": Field("int", 10, positive=True),
     "record_threshold": Field("number", 0.1, positive=True, doc="relative novelty threshold"),
+    "recording": Field("string", "novelty", choices=RECORDING_RULES,
+                       doc="'novelty' (Remark 16 as written) or 'prediction_error' (also reject points the current estimate does not predict)"),
+    "record_outlier_factor": Field("number", 4.0, positive=True, doc="kappa of 'prediction_error': pass if |error| <= kappa x running RMS"),
+    "record_scale_rate": Field("number", 0.05, positive=True, doc="lambda of the running error scale of 'prediction_error' (<= 1)"),
 }
+_U_LOOP = {"u_loop": Field("string", "previous", choices=U_LOOPS,
+                           doc="'previous': U = diag(u_{k-1}) (spec §9 #20); 'exact': solve the U algebraic loop (spec §4.1)")}
 _GAIN = {"Kr0": Field("number", 1.0, positive=True), "Kr_init": Field("number", 1.0, nonnegative=True),
          "Kr_max": Field("number", 3.0, positive=True), "Kr_nu": Field("number", 0.1, positive=True)}
 
@@ -108,6 +114,8 @@ def _check(where, spec):
     for name in ("eta1", "eta2"):
         if name in spec and spec[name] is None:
             fail(f"{where}.{name}", "required (vector)")
+    if "record_scale_rate" in spec and not spec["record_scale_rate"] <= 1.0:
+        fail(f"{where}.record_scale_rate", f"expected a value in (0, 1], got {spec['record_scale_rate']}")
 
 
 def _common(spec, model, reference):
@@ -121,12 +129,13 @@ def _common(spec, model, reference):
 
 def _learning(spec):
     return dict(learning=ConcurrentLearning(jnp.asarray(spec["eta1"]), jnp.asarray(spec["eta2"])), capacity=spec["capacity"],
-                record_every=spec["record_every"], record_threshold=spec["record_threshold"])
+                record_every=spec["record_every"], record_threshold=spec["record_threshold"], recording=spec["recording"],
+                record_outlier_factor=spec["record_outlier_factor"], record_scale_rate=spec["record_scale_rate"])
 
 
 register_controller("qp_irclf", ControllerType(
-    fields={**_COMMON, **_LEARNING, **_GAIN}, check=_check,
-    build=lambda spec, model, reference: QPIRCLF(**_common(spec, model, reference), **_learning(spec),
+    fields={**_COMMON, **_LEARNING, **_GAIN, **_U_LOOP}, check=_check,
+    build=lambda spec, model, reference: QPIRCLF(**_common(spec, model, reference), **_learning(spec), u_loop=spec["u_loop"],
                                                  robust_gain=AdaptiveRobustGain(spec["Kr0"], spec["Kr_init"], spec["Kr_max"], spec["Kr_nu"])),
 ))
 register_controller("adaptive_qp_rclf", ControllerType(

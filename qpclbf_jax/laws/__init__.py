@@ -6,6 +6,6 @@ from ._filtered_cl import (
     FilterState as FilterState,
     adaptation_gain as adaptation_gain,
 )
-from ._history_stack import HistoryStack as HistoryStack
+from ._history_stack import HistoryStack as HistoryStack, PredictionErrorGate as PredictionErrorGate
 from ._projection import projection as projection, projection_function as projection_function
 from ._robust_gain import AdaptiveRobustGain as AdaptiveRobustGain

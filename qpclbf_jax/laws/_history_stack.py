@@ -19,6 +19,16 @@ Here $\sigma_{min} = \sqrt{\lambda_{min}(\sum_i \Phi_i^T\Phi_i)}$ over the valid
 the smallest singular value of $Z = [\Phi_1^T, \ldots, \Phi_m^T] \in \mathbb R^{r\times m}$, 0 until
 $r$ independent points are stored). Recording decisions are discrete, so they carry no gradient
 (`stop_gradient`); the stored values do.
+
+Optional consistency gate (opt-in per controller, `PredictionErrorGate`): the novelty test above admits a point
+*because* it differs from the last one, so a point taken while an unmodelled disturbance acts (a push adds
+$Bd_a$ to the target of Ch.3 (3.40)) is the likeliest to be stored, and it then biases every later CL step.
+The gate rejects a candidate whose prediction error against the current estimate,
+$\lVert\Phi_c\hat\theta - y_c\rVert$, exceeds `factor` times a running RMS of the earlier candidates' errors.
+The running scale is a clipped (Huber-type) mean square, so a rejected outlier moves it by at most
+`rate * factor**2` of itself: a short disturbance cannot inflate it, and a lasting change of the error level
+still raises it geometrically, so the gate cannot lock the stack out for good. It is causal (no push times) and
+costs one residual per candidate.
 """
 
 import equinox as eqx
@@ -82,6 +92,40 @@ def min_eigenvalue(H: Float[Array, "r r"], sweeps: int | None = None) -> Float[A
 def _sigma_min(regressors, mask):
     H = jax.lax.stop_gradient(_information(regressors, mask))
     return jnp.sqrt(jnp.maximum(min_eigenvalue(H), 0.0))
+
+
+class PredictionErrorGate(eqx.Module):
+    r"""Running scale of CL prediction errors, and the test that keeps inconsistent candidates out (module docstring).
+
+    Attributes:
+        scale_sq: Running mean of $\min(\lVert r\rVert^2,\ \kappa^2 s^2)$ over the candidates tested so far ($s^2$).
+        initialised: Whether a candidate was tested yet (the first one sets the scale and is admitted).
+    """
+
+    scale_sq: Float[Array, ""]
+    initialised: Bool[Array, ""]
+
+    @classmethod
+    def empty(cls, dtype=float) -> "PredictionErrorGate":
+        """A gate that has seen no candidate."""
+        return cls(scale_sq=jnp.zeros((), dtype), initialised=jnp.asarray(False))
+
+    def test(self, residual: Float[Array, " q"], factor: Float[Array, ""], rate: Float[Array, ""],
+             enabled: Bool[Array, ""] = True) -> tuple["PredictionErrorGate", Bool[Array, ""]]:
+        r"""Test one candidate's prediction error $r = \Phi_c\hat\theta - y_c$; returns the new gate and whether it passed.
+
+        Passes when $\lVert r\rVert \le \kappa s$ ($\kappa$ = `factor`), or for the first candidate. The scale then
+        moves by $s^2 \leftarrow (1-\lambda)s^2 + \lambda\min(\lVert r\rVert^2, \kappa^2s^2)$ ($\lambda$ = `rate`); a
+        disabled call changes nothing and returns False.
+        """
+        r2 = jax.lax.stop_gradient(jnp.sum(jnp.square(residual))).astype(self.scale_sq.dtype)
+        limit = factor**2 * jnp.maximum(self.scale_sq, jnp.finfo(self.scale_sq.dtype).tiny)
+        passed = ~self.initialised | (r2 <= limit)
+        updated = jnp.where(self.initialised, (1.0 - rate) * self.scale_sq + rate * jnp.minimum(r2, limit), r2)
+        enabled = jnp.asarray(enabled)
+        new = PredictionErrorGate(scale_sq=jnp.where(enabled, updated, self.scale_sq),
+                                  initialised=self.initialised | enabled)
+        return new, enabled & passed
 
 
 class HistoryStack(eqx.Module):
