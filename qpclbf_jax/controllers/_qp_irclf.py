@@ -75,6 +75,9 @@ class ActiveSpaceState(eqx.Module):
         acceleration: The filtered $\hat{\ddot q}$ at this sample.
         step: Sample counter.
         gate: Running prediction-error scale of the `recording="prediction_error"` rule (unused otherwise).
+        regressor: $\hat\Psi = [Y(q,\dot q,\hat{\ddot q}),\ \mathrm{diag}(u)]$ of this sample (augmented, for every kind),
+            so that $\hat\Psi\Upsilon$ with the true $\Upsilon$, the augmented dynamics on the controller's own
+            accelerations, can be compared with $\hat\xi$ (`RMSExi_known`).
     """
 
     smoother: SmootherState
@@ -87,6 +90,7 @@ class ActiveSpaceState(eqx.Module):
     acceleration: Float[Array, " n"]
     step: Int[Array, ""]
     gate: PredictionErrorGate
+    regressor: Float[Array, "na p"]
 
 
 def check_recording(owner: str, recording, factor, rate):
@@ -148,6 +152,7 @@ def initial_state(ctrl, t0, x0, estimate0, robust_gain0, regressor_shape) -> tup
         robust_gain=jnp.asarray(robust_gain0, dtype), stack=HistoryStack.empty(ctrl.capacity, regressor_shape, dtype),
         pending_u=jnp.zeros((na,), dtype), v_ad=jnp.zeros((na,), dtype), acceleration=jnp.zeros((n,), dtype),
         step=jnp.asarray(0, jnp.int32), gate=PredictionErrorGate.empty(dtype),
+        regressor=jnp.zeros((na, model.parameters().shape[0] + na), dtype),
     )
     return (), state
 
@@ -156,6 +161,28 @@ def _regressor(model, kind, q, qdot, qddot, u):
     if kind == "augmented":
         return model.augmented_regressor(q, qdot, qddot, u)
     return model.regressor(q, qdot, qddot)
+
+
+def offer_point(ctrl, stack: HistoryStack, gate: PredictionErrorGate, psi, target, estimate, done):
+    r"""Offer one finished (smoothed) point $(\tilde\Psi_j, T_j)$ to the stack by the controller's recording rule.
+
+    `"prediction_error"` first tests $\tilde\Psi_j\hat\Upsilon - T_j$ against the running scale (`PredictionErrorGate`);
+    then (both rules) the relative novelty test and the $\sigma_{min}$ replacement of the shared stack.
+
+    Returns:
+        `(stack, gate, stored)`.
+    """
+    offer = jnp.asarray(done)
+    if getattr(ctrl, "recording", "novelty") == "prediction_error":
+        # One residual per finished point, against the estimate the controller holds now.
+        gate, consistent = gate.test(psi @ estimate - target, ctrl.record_outlier_factor, ctrl.record_scale_rate, offer)
+        offer = offer & consistent
+    # Scale-free novelty ‖ψ_c − ψ_L‖/‖ψ_c‖ ≥ ε (spec §4.5) expressed in the shared stack's test
+    # ‖ψ_c − ψ_L‖²/‖ψ_c‖ ≥ threshold, with threshold = ε²‖ψ_c‖.
+    threshold = ctrl.record_threshold**2 * jnp.linalg.norm(jax.lax.stop_gradient(psi))
+    stack, stored = jax.lax.cond(offer, lambda s: s.record(psi, target, threshold, True),
+                                 lambda s: (s, jnp.asarray(False)), stack)
+    return stack, gate, stored
 
 
 def active_space_sample(ctrl, kind: str, adaptive_gain: bool, t, x, state: ActiveSpaceState):
@@ -172,7 +199,7 @@ def active_space_sample(ctrl, kind: str, adaptive_gain: bool, t, x, state: Activ
 
     # 1. Filter and smoother (one augmented filter: its first block is the causal KF).
     learning = kind != "none"
-    start = learning & (state.step % ctrl.record_every == 0)
+    start = learning & (state.step % ctrl.record_every == 0) & (t >= getattr(ctrl, "record_start", 0.0))
     begin = start & ~state.smoother.active
     smoother, done, smoothed, filtered = ctrl.estimator.smoother_update(state.smoother, q, qdot, jnp.asarray(start))
     qddot_hat = filtered[:, 2]
@@ -181,16 +208,7 @@ def active_space_sample(ctrl, kind: str, adaptive_gain: bool, t, x, state: Activ
         qs, qds, qdds = smoothed[:, 0], smoothed[:, 1], smoothed[:, 2]
         psi_j = _regressor(model, kind, qs, qds, qdds, state.pending_u)
         target_j = qdds[l:] - b0 * state.pending_u
-        offer = done
-        if getattr(ctrl, "recording", "novelty") == "prediction_error":
-            # One residual per finished point, against the estimate the controller holds now.
-            gate, consistent = gate.test(psi_j @ state.estimate - target_j, ctrl.record_outlier_factor,
-                                         ctrl.record_scale_rate, done)
-            offer = done & consistent
-        # Scale-free novelty ‖ψ_c − ψ_L‖/‖ψ_c‖ ≥ ε (spec §4.5) expressed in the shared stack's test
-        # ‖ψ_c − ψ_L‖²/‖ψ_c‖ ≥ threshold, with threshold = ε²‖ψ_c‖.
-        threshold = ctrl.record_threshold**2 * jnp.linalg.norm(jax.lax.stop_gradient(psi_j))
-        stack = jax.lax.cond(offer, lambda s: s.record(psi_j, target_j, threshold, True)[0], lambda s: s, stack)
+        stack, gate, _ = offer_point(ctrl, stack, gate, psi_j, target_j, state.estimate, done)
 
     # 2. Error state, e = q_a^d − q_a (§3.4.2 B).
     ref, ref_dot, ref_ddot = ctrl.reference.derivatives(t, 2)
@@ -252,6 +270,7 @@ def active_space_sample(ctrl, kind: str, adaptive_gain: bool, t, x, state: Activ
         smoother=smoother, u_prev=u, estimate=estimate_new, robust_gain=Kr_new, stack=stack,
         pending_u=jnp.where(begin, u, state.pending_u), v_ad=v_ad, acceleration=qddot_hat,
         step=state.step + 1, gate=gate,
+        regressor=model.augmented_regressor(q, qdot, qddot_hat, u if exact_loop else state.u_prev),
     )
     limit = jnp.maximum(jnp.abs(ctrl.u_min), jnp.abs(ctrl.u_max)).astype(dtype)
     diag = Diagnostics(
@@ -279,6 +298,7 @@ class QPIRCLF(AbstractController):
         record_threshold: $\varepsilon_{rec}$ of the relative novelty test (spec §9 #17).
         record_outlier_factor: $\kappa$ of the `prediction_error` rule (a candidate passes with error $\le\kappa s$).
         record_scale_rate: $\lambda$ of the running error scale $s^2$ of that rule.
+        record_start: No recording candidate before this time (s); 0 = from the first sample (spec §4.5).
         record_every: Samples between recording candidates (static).
         capacity: History-stack size $m$ (static).
         recording: `"novelty"` (Remark 16 as written) or `"prediction_error"` (module docstring) (static).
@@ -299,6 +319,7 @@ class QPIRCLF(AbstractController):
     record_threshold: Float[Array, ""] = eqx.field(converter=as_float, default=0.1)
     record_outlier_factor: Float[Array, ""] = eqx.field(converter=as_float, default=4.0)
     record_scale_rate: Float[Array, ""] = eqx.field(converter=as_float, default=0.05)
+    record_start: Float[Array, ""] = eqx.field(converter=as_float, default=0.0)
     record_every: int = eqx.field(static=True, default=10)
     capacity: int = eqx.field(static=True, default=31)
     recording: str = eqx.field(static=True, default="novelty")

@@ -98,7 +98,8 @@ _LEARNING = {
     "record_scale_rate": Field("number", 0.05, positive=True, doc="lambda of the running error scale of 'prediction_error' (<= 1)"),
 }
 _U_LOOP = {"u_loop": Field("string", "previous", choices=U_LOOPS,
-                           doc="'previous': U = diag(u_{k-1}) (spec §9 #20); 'exact': solve the U algebraic loop (spec §4.1)")}
+                           doc="'previous': U = diag(u_{k-1}) (spec §9 #20); 'exact': solve the U algebraic loop (spec §4.1)"),
+           "record_start": Field("number", 0.0, nonnegative=True, doc="no recording candidate before this time (s)")}
 _GAIN = {"Kr0": Field("number", 1.0, positive=True), "Kr_init": Field("number", 1.0, nonnegative=True),
          "Kr_max": Field("number", 3.0, positive=True), "Kr_nu": Field("number", 0.1, positive=True)}
 
@@ -136,6 +137,7 @@ def _learning(spec):
 register_controller("qp_irclf", ControllerType(
     fields={**_COMMON, **_LEARNING, **_GAIN, **_U_LOOP}, check=_check,
     build=lambda spec, model, reference: QPIRCLF(**_common(spec, model, reference), **_learning(spec), u_loop=spec["u_loop"],
+                                                 record_start=spec["record_start"],
                                                  robust_gain=AdaptiveRobustGain(spec["Kr0"], spec["Kr_init"], spec["Kr_max"], spec["Kr_nu"])),
 ))
 register_controller("adaptive_qp_rclf", ControllerType(
@@ -182,6 +184,10 @@ def run_metrics(plant, model, traj, kind: str, fall_after: float = 0.5) -> dict:
     xi = true_xi(plant, b0, xs, us)
     xi_hat = traj.discrete_states.v_ad
     out["RMSExi"] = jnp.sqrt(jnp.mean(jnp.sum((xi - xi_hat) ** 2, axis=-1))) if kind != "none" else jnp.nan
+    # Against what the controller can know: ξ on its own accelerations, Ψ̂Υ (true Υ, the KF's q̈̂ and the U it used), so
+    # that only the parameter error Ψ̂Υ̃ (ε_Υ of (3.19)) is left, not the KF's acceleration error inside Ψ̂.
+    xi_known = jnp.einsum("sap,p->sa", traj.discrete_states.regressor, plant.augmented_parameters(b0))
+    out["RMSExi_known"] = jnp.sqrt(jnp.mean(jnp.sum((xi_known - xi_hat) ** 2, axis=-1))) if kind != "none" else jnp.nan
     if isinstance(plant, FootLeg):
         F = jax.vmap(plant.spring_forces)(xs[:, :n], xs[:, n:])
         late = (ts > fall_after)[:, None]
@@ -205,22 +211,33 @@ def _noise(scenario, plant):
                              scenario.simulation["dt"], exp.get("noise_seed", 0))
 
 
-TABLE_ROWS = {"foot_leg": ["RMSEt", "umax", "RMSu", "Fsr_max", "Fsl_max", "Fsr_min", "Fsl_min", "Fsr_min_late", "Fsl_min_late", "RMSExi"],
-              "crane": ["RMSEt", "umax", "RMSu", "RMSExi", "theta_max"]}
+TABLE_ROWS = {"foot_leg": ["RMSEt", "umax", "RMSu", "Fsr_max", "Fsl_max", "Fsr_min", "Fsl_min", "Fsr_min_late", "Fsl_min_late", "RMSExi",
+                           "RMSExi_known"],
+              "crane": ["RMSEt", "umax", "RMSu", "RMSExi", "RMSExi_known", "theta_max"]}
+
+
+# Column of `[thesis.table]` rows ([proposed, adaptive, baseline]) that a variant of each type is compared with.
+_THESIS_COLUMN = {"qp_irclf": 0, "adaptive_qp_rclf": 1, "qp_rclf": 2}
 
 
 def format_ch3_table(scenario, results) -> str:
-    """Markdown table: ours next to the thesis's (`[thesis.table]`: row -> [proposed, adaptive, baseline])."""
+    """Markdown table: ours next to the thesis's (`[thesis.table]`: row -> [proposed, adaptive, baseline]).
+
+    Each variant is set beside the thesis's column of its controller type, so a second variant of one type (e.g.
+    the proposed controller with the literal recording rule) sits next to the same thesis numbers.
+    """
     rows = TABLE_ROWS[scenario.plant["type"]]
     thesis = scenario.thesis.get("table", {})
     labels = list(results)
+    types = {v["label"]: v["type"] for v in scenario.variants}
     head = "| metric | " + " | ".join(f"{lbl} (ours / thesis)" for lbl in labels) + " |"
     lines = [f"### {scenario.title} ({scenario.figure})", "", head, "|" + "---|" * (len(labels) + 1)]
     for row in rows:
         cells = []
-        for i, lbl in enumerate(labels):
+        for lbl in labels:
             ours = float(results[lbl][row])
-            th = thesis.get(row, [None] * len(labels))[i] if row in thesis else None
+            column = thesis.get(row)
+            th = column[_THESIS_COLUMN[types[lbl]]] if column is not None and lbl in types else None
             cells.append(f"{ours:.4g} / {'-' if th is None else th}")
         lines.append(f"| {row} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
@@ -250,6 +267,7 @@ def run_table(scenario, out_dir: Path, progress):
         final = traj.final_controller_state[1]
         results[variant["label"]] = {**std, **metrics, "estimate_final": np.asarray(final.estimate),
                                      "Kr_final": float(final.robust_gain), "Kr_max_reached": float(np.max(traj.discrete_states.robust_gain)),
+                                     "Kr_mid": float(gain_at(traj.ts, traj.discrete_states.robust_gain, 0.5 * scenario.simulation["t_final"])),
                                      "stack_count": int(final.stack.count), "stack_sigma_min": float(final.stack.sigma_min())}
         trajectories[variant["label"]] = traj
         progress(f"  done in {timings[variant['label']]['seconds_including_compile']:.1f} s")
@@ -432,6 +450,23 @@ def run_sweep(scenario, out_dir: Path, progress):
 
 
 # --------------------------------------------------------------------------------------------- claims
+def gain_at(ts, gains, t):
+    """$K_r$ at the saved sample nearest to `t`."""
+    ts, gains = np.asarray(ts), np.asarray(gains)
+    return gains[int(np.argmin(np.abs(ts - t)))]
+
+
+# "No drift" (property (iv) of §3.4.2 C) as a finding: over the second half of the run, K_r moves by at most this
+# fraction of its projection bound K_r,max sqrt(1 + nu) (3.36).
+DRIFT_TOLERANCE = 0.02
+
+
+def pushes_in_window(scenario) -> int:
+    """Number of `push` disturbances that start inside the run's horizon (0: a push claim is not tested)."""
+    t_final = scenario.simulation["t_final"]
+    return sum(1 for d in scenario.disturbances if d["type"] == "push" and d["start"] < t_final)
+
+
 def _labels(scenario):
     by_type = {}
     for v in scenario.variants:
@@ -439,50 +474,91 @@ def _labels(scenario):
     return by_type.get("qp_irclf"), by_type.get("adaptive_qp_rclf"), by_type.get("qp_rclf")
 
 
-def _best_claims(scenario, output, tag):
+def _best_claims(scenario, output, tag, needs_push=False):
     prop, adap, base = _labels(scenario)
     res = output["results"]
+    untested = needs_push and pushes_in_window(scenario) == 0
+    note = " (no push inside the horizon: not tested)" if untested else ""
     claims = []
     for key, name in (("RMSEt", "tracking RMSEt"), ("umax", "peak torque umax"), ("RMSu", "RMS torque RMSu")):
         ours = {lbl: float(res[lbl][key]) for lbl in (prop, adap, base)}
-        held = ours[prop] < min(ours[adap], ours[base])
+        held = None if untested else ours[prop] < min(ours[adap], ours[base])
         claims.append(_claim(f"{tag}: the proposed QP-IRCLF is best on {name}", held,
-                             ", ".join(f"{k} {v:.4g}" for k, v in ours.items())))
+                             ", ".join(f"{k} {v:.4g}" for k, v in ours.items()) + note))
     xi_p, xi_a = float(res[prop]["RMSExi"]), float(res[adap]["RMSExi"])
     claims.append(_claim(f"{tag}: the proposed controller estimates the augmented dynamics better (RMSEξ) than the adaptive QP-RCLF",
-                         xi_p < xi_a, f"{xi_p:.4g} vs {xi_a:.4g} ({100 * (1 - xi_p / xi_a):.0f} % better)"))
+                         None if untested else xi_p < xi_a, f"{xi_p:.4g} vs {xi_a:.4g} ({100 * (1 - xi_p / xi_a):.0f} % better)" + note))
     return claims
 
 
-def _fall_claims(scenario, output, tag, falls):
+def _fall_claims(scenario, output, tag, falls, needs_push=False):
+    """One claim per variant: falls or not as Table 3.1 says for its controller type (`falls`: proposed, adaptive, baseline).
+
+    Every variant is checked, so the proposed controller with the literal recording rule keeps its own row.
+    """
     res = output["results"]
+    expected_by_type = dict(zip(("qp_irclf", "adaptive_qp_rclf", "qp_rclf"), falls))
+    untested = needs_push and pushes_in_window(scenario) == 0
     claims = []
-    for lbl, expected in zip(_labels(scenario), falls):
+    for v in scenario.variants:
+        lbl, expected = v["label"], expected_by_type[v["type"]]
         fmin = min(float(res[lbl]["Fsr_min_late"]), float(res[lbl]["Fsl_min_late"]))
         fell = fmin < 0
         claims.append(_claim(f"{tag}: '{lbl}' {'falls' if expected else 'does not fall'} (min spring force over t > 0.5 s "
-                             f"{'<' if expected else '>='} 0), as in Table 3.1", fell == expected, f"min F = {fmin:.1f} N"))
+                             f"{'<' if expected else '>='} 0), as in Table 3.1", None if untested else fell == expected,
+                             f"min F = {fmin:.1f} N" + (" (no push inside the horizon: not tested)" if untested else "")))
     return claims
 
 
+def drift_claim(label, Kr_mid, Kr_end, bound, t_mid, t_end, tag):
+    """Property (iv) "no drift" of the adaptive K_r as a finding: |K_r(t_end) − K_r(t_mid)| <= DRIFT_TOLERANCE x bound."""
+    change = Kr_end - Kr_mid
+    tol = DRIFT_TOLERANCE * bound
+    saturated = " (at the projection bound)" if Kr_end >= 0.99 * bound else ""
+    return _claim(f"{tag}: '{label}' K_r does not drift (§3.4.2 C (iv)): |K_r(t_end) − K_r(t_mid)| <= "
+                  f"{100 * DRIFT_TOLERANCE:g} % of Kr_max sqrt(1+nu)", abs(change) <= tol,
+                  f"K_r({t_mid:g} s) = {Kr_mid:.4f}, K_r({t_end:g} s) = {Kr_end:.4f}: change {change:+.4f}, tolerance {tol:.4f}, "
+                  f"bound {bound:.4f}{saturated}")
+
+
 def _gain_claims(scenario, output, tag):
-    prop = _labels(scenario)[0]
-    v = next(v for v in scenario.variants if v["label"] == prop)
-    bound = v["Kr_max"] * np.sqrt(1 + v["Kr_nu"])
-    kmax = output["results"][prop]["Kr_max_reached"]
-    return [_claim(f"{tag}: K_r(t) <= Kr_max sqrt(1+nu) = {bound:.4f} (3.36)", kmax <= bound, f"max K_r = {kmax:.4f}",
-                   kind="construction")]
+    claims = []
+    t_end = scenario.simulation["t_final"]
+    for v in scenario.variants:
+        if v["type"] != "qp_irclf":
+            continue
+        r = output["results"][v["label"]]
+        bound = v["Kr_max"] * np.sqrt(1 + v["Kr_nu"])
+        kmax = r["Kr_max_reached"]
+        claims.append(_claim(f"{tag}: '{v['label']}' K_r(t) <= Kr_max sqrt(1+nu) = {bound:.4f} (3.36)", kmax <= bound,
+                             f"max K_r = {kmax:.4f}", kind="construction"))
+        claims.append(drift_claim(v["label"], float(r["Kr_mid"]), float(r["Kr_final"]), bound, 0.5 * t_end, t_end, tag))
+    return claims
+
+
+def _stack_claims(scenario, output, tag):
+    """The stack fills (Remark 16: rank r + n_a needs m >= (r + n_a)/n_a points) for every learning variant."""
+    claims = []
+    for v in scenario.variants:
+        if v["type"] == "qp_rclf":
+            continue
+        r = output["results"][v["label"]]
+        claims.append(_claim(f"{tag}: '{v['label']}' fills its history stack and it reaches full rank (Remark 16)",
+                             r["stack_count"] == v["capacity"] and r["stack_sigma_min"] > 0,
+                             f"{r['stack_count']} of {v['capacity']} points, sigma_min {r['stack_sigma_min']:.3g}"))
+    return claims
 
 
 @register_claims("ch3-c1-foot-leg")
 def _c1(scenario, output):
     return (_best_claims(scenario, output, "Condition 1") + _fall_claims(scenario, output, "Condition 1", (False, False, True))
-            + _gain_claims(scenario, output, "Condition 1"))
+            + _gain_claims(scenario, output, "Condition 1") + _stack_claims(scenario, output, "Condition 1"))
 
 
 @register_claims("ch3-c2-foot-leg-push")
 def _c2(scenario, output):
-    return (_best_claims(scenario, output, "Condition 2") + _fall_claims(scenario, output, "Condition 2", (False, True, True))
+    return (_best_claims(scenario, output, "Condition 2", needs_push=True)
+            + _fall_claims(scenario, output, "Condition 2", (False, True, True), needs_push=True)
             + _gain_claims(scenario, output, "Condition 2"))
 
 
@@ -493,7 +569,7 @@ def _c3(scenario, output):
 
 @register_claims("ch3-c4-crane-push")
 def _c4(scenario, output):
-    return _best_claims(scenario, output, "Condition 4") + _gain_claims(scenario, output, "Condition 4")
+    return _best_claims(scenario, output, "Condition 4", needs_push=True) + _gain_claims(scenario, output, "Condition 4")
 
 
 @register_claims("ch3-sweep-foot-leg")

@@ -95,6 +95,10 @@ def _experiment_section(name, scenario, output, error, seconds, folder: Path) ->
         lines += [f"| {_md_escape(c['claim'])} | {c.get('kind', 'finding')} | {_VERDICT[c['held']]} | {_md_escape(c['detail'])} |"
                   for c in claims]
         lines.append("")
+    if getattr(scenario, "notes", None):
+        lines += ["**Notes** (mechanisms behind the results, with their ablation numbers):", ""]
+        lines += [f"- **{_md_escape(k)}.** {_md_escape(v)}" for k, v in scenario.notes.items()]
+        lines.append("")
     if scenario.proposals:
         lines += ["<details><summary>Values the thesis leaves unstated, as chosen in the scenario "
                   f"({len(scenario.proposals)})</summary>", "", "| quantity | choice and reason |", "|---|---|"]

@@ -12,7 +12,9 @@ A scenario file has these tables (unknown tables or fields are errors):
   the `metrics` to plot;
 - `[experiment]`: runner-specific settings (validated by the runner);
 - `[thesis]`: what the thesis reports, for the report; `[proposals]`: every value the thesis
-  leaves unstated, `key = "one-line reason"`.
+  leaves unstated, `key = "one-line reason"`;
+- `[notes]`: optional paragraphs for the report, `key = "text"` (e.g. the mechanism behind a claim that is
+  not held, with its ablation numbers); rendered after the claims.
 
 Plant and controller types are registered by the chapter modules (see `_registry.py`).
 """
@@ -65,7 +67,7 @@ DISTURBANCE_TYPES = {
               "seed": Field("int", 0, nonnegative=True)},
 }
 TOP_LEVEL = {"scenario", "plant", "model", "controller", "variants", "reference", "simulation", "disturbance", "sweep",
-             "experiment", "proposals", "thesis"}
+             "experiment", "proposals", "thesis", "notes"}
 
 
 def _typed(where: str, table, registry: dict, default_type: str | None = None, extra=()):
@@ -170,6 +172,7 @@ class Scenario:
     proposals: dict[str, str]
     thesis: dict[str, Any] = field(default_factory=dict)
     source: str = ""
+    notes: dict[str, str] = field(default_factory=dict)
 
 
 def parse_scenario(data: dict, source: str = "<dict>") -> Scenario:
@@ -234,6 +237,11 @@ def parse_scenario(data: dict, source: str = "<dict>") -> Scenario:
         fail("proposals", "expected a table of one-line reasons")
     for key, reason in proposals.items():
         check_field(f"proposals.{key}", reason, Field("string"))
+    notes = data.get("notes", {})
+    if not isinstance(notes, dict):
+        fail("notes", "expected a table of paragraphs, key = \"text\"")
+    for key, text in notes.items():
+        check_field(f"notes.{key}", text, Field("string"))
     disturbances_in = data.get("disturbance", [])
     if isinstance(disturbances_in, dict):
         disturbances_in = [disturbances_in]
@@ -255,7 +263,7 @@ def parse_scenario(data: dict, source: str = "<dict>") -> Scenario:
         reference=_typed("reference", data.get("reference", {}), REFERENCE_TYPES, default_type="sinusoid"),
         simulation=_simulation("simulation", data.get("simulation", {}), plant_type.state_dim),
         disturbances=disturbances, sweep=sweep, experiment=experiment, proposals=dict(proposals), thesis=thesis,
-        source=source,
+        source=source, notes=dict(notes),
     )
 
 
