@@ -84,14 +84,17 @@ def test_gate_scale_is_robust_and_cannot_lock_out():
     assert bool(ok) and float(gate.scale_sq) == 1.0  # the first candidate sets the scale
     g2, ok = gate.test(jnp.array([100.0]), 4.0, 0.05)
     assert not bool(ok)
-    np.testing.assert_allclose(float(g2.scale_sq), 0.95 + 0.05 * 16.0)  # an outlier moves s² by at most λκ²s²
+    np.testing.assert_allclose(float(g2.scale_sq), 1.05)  # an outlier only inflates s² by 1 + λ
+    g2b, ok = gate.test(jnp.array([2.0]), 4.0, 0.05)
+    assert bool(ok)
+    np.testing.assert_allclose(float(g2b.scale_sq), 0.95 + 0.05 * 4.0)  # an admitted one enters the mean square
     g3, ok = gate.test(jnp.array([3.9]), 4.0, 0.05)
     assert bool(ok)
     same, ok = gate.test(jnp.array([100.0]), 4.0, 0.05, enabled=False)
     assert not bool(ok) and float(same.scale_sq) == float(gate.scale_sq)
     # A lasting 100x rise of the error level is admitted again after a bounded number of candidates.
     results = []
-    for _ in range(40):
+    for _ in range(250):  # (100/4)² / 1.05^n <= 1 at n = 133
         gate, ok = gate.test(jnp.array([100.0]), 4.0, 0.05)
         results.append(bool(ok))
     assert any(results)

@@ -25,10 +25,11 @@ Optional consistency gate (opt-in per controller, `PredictionErrorGate`): the no
 $Bd_a$ to the target of Ch.3 (3.40)) is the likeliest to be stored, and it then biases every later CL step.
 The gate rejects a candidate whose prediction error against the current estimate,
 $\lVert\Phi_c\hat\theta - y_c\rVert$, exceeds `factor` times a running RMS of the earlier candidates' errors.
-The running scale is a clipped (Huber-type) mean square, so a rejected outlier moves it by at most
-`rate * factor**2` of itself: a short disturbance cannot inflate it, and a lasting change of the error level
-still raises it geometrically, so the gate cannot lock the stack out for good. It is causal (no push times) and
-costs one residual per candidate.
+The running scale is a mean square of the *admitted* candidates' errors; a rejected candidate only inflates it by
+the factor $1 + \lambda$, so a disturbance lasting $n$ candidates raises the limit by $(1+\lambda)^{n/2}$ (a 1 s push
+at one candidate per 60 ms: ×1.5), while a lasting rise of the error level is admitted again after
+$\log(\text{rise}^2/\kappa^2)/\log(1+\lambda)$ candidates, so the gate cannot lock the stack out for good. It is causal
+(no push times) and costs one residual per candidate.
 """
 
 import equinox as eqx
@@ -98,7 +99,7 @@ class PredictionErrorGate(eqx.Module):
     r"""Running scale of CL prediction errors, and the test that keeps inconsistent candidates out (module docstring).
 
     Attributes:
-        scale_sq: Running mean of $\min(\lVert r\rVert^2,\ \kappa^2 s^2)$ over the candidates tested so far ($s^2$).
+        scale_sq: Running mean square $s^2$ of the admitted candidates' errors (inflated by rejections).
         initialised: Whether a candidate was tested yet (the first one sets the scale and is admitted).
     """
 
@@ -115,13 +116,14 @@ class PredictionErrorGate(eqx.Module):
         r"""Test one candidate's prediction error $r = \Phi_c\hat\theta - y_c$; returns the new gate and whether it passed.
 
         Passes when $\lVert r\rVert \le \kappa s$ ($\kappa$ = `factor`), or for the first candidate. The scale then
-        moves by $s^2 \leftarrow (1-\lambda)s^2 + \lambda\min(\lVert r\rVert^2, \kappa^2s^2)$ ($\lambda$ = `rate`); a
-        disabled call changes nothing and returns False.
+        moves by $s^2 \leftarrow (1-\lambda)s^2 + \lambda\lVert r\rVert^2$ if it passed and $s^2 \leftarrow (1+\lambda)s^2$ if not
+        ($\lambda$ = `rate`); a disabled call changes nothing and returns False.
         """
         r2 = jax.lax.stop_gradient(jnp.sum(jnp.square(residual))).astype(self.scale_sq.dtype)
         limit = factor**2 * jnp.maximum(self.scale_sq, jnp.finfo(self.scale_sq.dtype).tiny)
         passed = ~self.initialised | (r2 <= limit)
-        updated = jnp.where(self.initialised, (1.0 - rate) * self.scale_sq + rate * jnp.minimum(r2, limit), r2)
+        updated = jnp.where(passed, (1.0 - rate) * self.scale_sq + rate * r2, (1.0 + rate) * self.scale_sq)
+        updated = jnp.where(self.initialised, updated, r2)
         enabled = jnp.asarray(enabled)
         new = PredictionErrorGate(scale_sq=jnp.where(enabled, updated, self.scale_sq),
                                   initialised=self.initialised | enabled)
