@@ -1,6 +1,7 @@
 """Chapter 3 options of issue #17: the prediction-error recording rule, the exact U loop, the no-drift and push claims."""
 
 import dataclasses
+from pathlib import Path
 
 import equinox as eqx
 import jax
@@ -166,3 +167,21 @@ def test_table_sets_each_variant_beside_its_types_thesis_column():
 def test_options_are_validated_at_the_boundary(field, value):
     with pytest.raises(ValueError, match=field):
         make_proposed(**{field: value})
+
+
+def test_scenario_notes_are_validated_and_rendered(tmp_path):
+    """The generic `[notes]` table: strings only, rendered after the claims (where the Ch.3 mechanisms are written)."""
+    import tomllib
+
+    from qpclbf_jax.experiments._reproduce import _experiment_section
+    from qpclbf_jax.experiments._schema import parse_scenario
+
+    scenario = load_scenario("ch3-c2-foot-leg-push")
+    data = tomllib.loads(Path(scenario.source).read_text())
+    parsed = parse_scenario({**data, "notes": {"why": "because | of this"}})
+    assert parsed.notes == {"why": "because | of this"}
+    with pytest.raises(ValueError, match="notes.why"):
+        parse_scenario({**data, "notes": {"why": 3}})
+    output = {"figures": [], "table": "", "claims": [{"claim": "c", "held": False, "detail": "d", "kind": "finding"}]}
+    text = "\n".join(_experiment_section(parsed.name, parsed, output, None, 1.0, tmp_path))
+    assert "- **why.** because \\| of this" in text and text.index("**why.**") > text.index("| c |")
