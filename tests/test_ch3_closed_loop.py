@@ -65,7 +65,12 @@ def test_bad_construction_names_the_field():
 def test_ch3_scenarios_parse_and_reject_bad_fields(tmp_path):
     for name in ("ch3-c1-foot-leg", "ch3-c2-foot-leg-push", "ch3-c3-crane", "ch3-c4-crane-push", "ch3-sweep-foot-leg"):
         scenario = load_scenario(name)
-        assert len(scenario.variants) == 3 and scenario.proposals
+        types = [v["type"] for v in scenario.variants]
+        assert {"qp_irclf", "adaptive_qp_rclf", "qp_rclf"} <= set(types) and scenario.proposals
+        # The proposed controller records with the prediction-error rule; C1/C2 keep the literal rule as a second variant.
+        assert scenario.variants[0]["recording"] == "prediction_error"
+        literal = [v for v in scenario.variants if v["type"] == "qp_irclf" and v["recording"] == "novelty"]
+        assert len(literal) == (1 if "foot-leg" in name and "sweep" not in name else 0)
     from pathlib import Path
 
     text = Path(load_scenario("ch3-c1-foot-leg").source).read_text()
