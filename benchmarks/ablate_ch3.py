@@ -124,11 +124,10 @@ def main(argv=None):
     dt, t_final = sim["dt"], args.t_final or sim["t_final"]
     controller = build_controller(variant, model, reference, dt)
     pushes = [d for d in sc.disturbances if d["type"] == "push"]
+    # A condition without pushes (C1, C3) uses its pushed sibling's size (30 N m foot-leg, 20 N crane); push members default to 0 there.
     push_size = float(max(abs(np.asarray(pushes[0]["magnitude"])))) if pushes else 30.0 if plant.num_dof == 3 else 20.0
     push_duration = pushes[0]["duration"] if pushes else 0.1
     push_start = tuple(d["start"] for d in pushes) if pushes else (30.0, 60.0)
-    if not pushes:  # a condition without pushes: push members default to 0
-        push_size = push_size
     axes = {"seed": [0], "push": [1.0 if pushes else 0.0], "noise": [1.0], "delta": [0.0]}
     for part in args.members.split():
         k, v = part.split("=")
