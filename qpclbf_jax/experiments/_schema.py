@@ -288,6 +288,11 @@ def parse_scenario(data: dict, source: str = "<dict>") -> Scenario:
         fail("proposals", "expected a table of one-line reasons")
     for key, reason in proposals.items():
         check_field(f"proposals.{key}", reason, Field("string"))
+    notes = data.get("notes", {})
+    if not isinstance(notes, dict):
+        fail("notes", "expected a table of paragraphs, key = \"text\"")
+    for key, text in notes.items():
+        check_field(f"notes.{key}", text, Field("string"))
     disturbances_in = data.get("disturbance", [])
     if isinstance(disturbances_in, dict):
         disturbances_in = [disturbances_in]
@@ -300,9 +305,6 @@ def parse_scenario(data: dict, source: str = "<dict>") -> Scenario:
     thesis = data.get("thesis", {})
     if not isinstance(thesis, dict):
         fail("thesis", "expected a table")
-    notes = data.get("notes", {})
-    if not isinstance(notes, dict) or not all(isinstance(v, str) for v in notes.values()):
-        fail("notes", "expected a table of strings (one paragraph per finding: its mechanism and ablation numbers)")
     experiment = _experiment("experiment", data.get("experiment", {}), head["runner"])
     true_plant = plant_type.build(plant)  # plain arrays, nothing compiled: its sizes and `lost` defaults
     simulation = _simulation("simulation", data.get("simulation", {}), plant_type.state_dim, true_plant)
