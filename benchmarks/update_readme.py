@@ -157,6 +157,17 @@ def rows():
                        f"({tight.get('us_per_problem', float('nan')):.3g} µs); ElastiQP {elastic.get('us_per_problem', float('nan')):.3g} µs; "
                        f"cvxpy+OSQP loop {loop.get('us_per_problem', float('nan')):,.0f} µs | {qp['device']}, {qp['cpu_count']} cores |")
     out += anchor_rows()
+    cbf = _load("cbfpy.json")
+    if cbf:
+        a, t = cbf["agreement"], cbf["timing"]
+        by_round = t.get("ratio_by_round") or []
+        spread = f" ({min(by_round):.0f}–{max(by_round):.0f} by round)" if by_round and not isinstance(by_round[0], dict) else ""
+        out.append(f"| peer library: adaptive-cruise-control safety filter vs cbfpy {cbf['versions']['cbfpy']} (same QP, qpax at tol 1e-10), "
+                   f"{t['batch']} members × {t['t_final_s']:g} s at {1 / t['dt_s']:g} Hz, float64 | controls agree to "
+                   f"{a['max_abs_du_closed_loops_N']:.1e} N along the closed loop (u up to {a['u_scale_N']:.0f} N; filter active at "
+                   f"{a['samples_with_filter_active']} of {a['samples']} samples) | **{t['ratio_cbfpy_over_qpclbf_jax_median_paired']:.0f}×** "
+                   f"cbfpy's throughput, paired median{spread}; through the exact active-set path "
+                   f"{t['ratio_cbfpy_over_qpclbf_jax_active_set_median_paired']:.0f}× | {cbf['device']}, {cbf['cpu_count']} cores (shared) |")
     from tuning_rows import rows as tuning_rows  # the same folder: tuning, worst case, memory, Monte Carlo
 
     return out + tuning_rows()
