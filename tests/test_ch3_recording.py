@@ -184,4 +184,4 @@ def test_scenario_notes_are_validated_and_rendered(tmp_path):
         parse_scenario({**data, "notes": {"why": 3}})
     output = {"figures": [], "table": "", "claims": [{"claim": "c", "held": False, "detail": "d", "kind": "finding"}]}
     text = "\n".join(_experiment_section(parsed.name, parsed, output, None, 1.0, tmp_path))
-    assert "- **why.** because \\| of this" in text and text.index("**why.**") > text.index("| c |")
+    assert "- **why**: because \\| of this" in text and text.index("**why**") > text.index("| c |")
