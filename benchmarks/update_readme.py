@@ -130,7 +130,7 @@ def rows():
                        f"run {r['run_s']:.2f} s (compile {r['compile_s']:.1f} s), {r['sim_steps_per_s'] / 1e6:.2f} M sim-steps/s | "
                        f"{ratio} | {ch4['device']}, {ch4['cpu_count']} cores |")
     known = {"sweep.json", "arclf_surface.json", "ch3_sweep.json", "ch4_sweep.json", "ch5_sweep.json", "qp.json", "qp_quick.json",
-             "tuning.json", "montecarlo.json"}  # the last two: tuning_rows.py
+             "tuning.json", "montecarlo.json", "anchors.json", "cbfpy.json"}  # tuning, montecarlo: tuning_rows.py; anchors, cbfpy: below
     for path in sorted(RESULTS.glob("*.json")):  # benchmarks added later: a generic row from their own fields
         if path.name in known or "quick" in path.stem:
             continue
