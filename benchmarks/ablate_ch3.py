@@ -4,7 +4,7 @@ One vmapped closed-loop call per controller setting; members vary the noise seed
 scenario's ±30 N·m), the noise level (× the scenario's σ) and the model uncertainty Δ (nominal = true / (1 + Δ)).
 
     python benchmarks/ablate_ch3.py --scenario ch3-c2-foot-leg-push --set recording=prediction_error \
-        --members "seed=0,1,2 push=0,0.8,1,1.2" --out /tmp/c2_new.json
+        --members "seed=0,1,2 push=0,0.8,1,1.2" --out c2_new.json
 
 Per member it prints falls?, min spring force (t > 0.5 s), RMSEt, RMSEξ (true / known), Υ̂(t_end), K_r at t_mid and
 t_end, the stack's fill and the largest stored-point error against the true Υ, and two offline least-squares fits

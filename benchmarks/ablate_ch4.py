@@ -5,11 +5,13 @@
 `key=JSON` overrides a `[controller]` field of the scenario's first variant (e.g. `weight_bound=[5,50,500]`,
 `adaptation_gain=1.0`, `cl_targets='"kf_residual"'`, `weight_feedforward=false`); `_variant=i` starts from variant i,
 `_nodist=true` removes the disturbance. Prints one `RESULT {json}` line (Table 4.1 metrics, gain and weight statistics, the
-estimates' and both targets' RMS errors against the true lumps) and writes /tmp/ch4/LABEL.npz for networks-on runs.
+estimates' and both targets' RMS errors against the true lumps) and writes $ABLATE_CH4_DIR/LABEL.npz (default: a
+`ablate_ch4` folder under the system's temporary directory) for networks-on runs.
 """
 import json
 import os
 import sys
+import tempfile
 import time
 
 import jax
@@ -74,8 +76,9 @@ if ctrl.networks is not None:
         errs.append(float(np.sqrt(np.mean((smt[idx, j] - lumps[idx - 5, j]) ** 2))) if idx.size else None)
     out["smoothed_target_err_rms"] = errs
     out["n_finalised"] = fin.sum(0).tolist()
-    os.makedirs("/tmp/ch4", exist_ok=True)
-    np.savez(f"/tmp/ch4/{label}.npz", ts=np.asarray(traj.ts), lumps=lumps, est=est, targets=tg, W=W, kr=kr, xs=np.asarray(traj.xs))
+    folder = os.environ.get("ABLATE_CH4_DIR", os.path.join(tempfile.gettempdir(), "ablate_ch4"))
+    os.makedirs(folder, exist_ok=True)
+    np.savez(os.path.join(folder, f"{label}.npz"), ts=np.asarray(traj.ts), lumps=lumps, est=est, targets=tg, W=W, kr=kr, xs=np.asarray(traj.xs))
 # first time |z3| > bound
 z3 = np.abs(np.asarray(traj.xs)[:, 1]); ts = np.asarray(traj.ts)
 bad = np.nonzero(z3 > 2 * np.pi / 5)[0]
