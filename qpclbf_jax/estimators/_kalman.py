@@ -99,17 +99,7 @@ class KinematicKalmanFilter(eqx.Module):
     def _predict_update(self, mean, cov, A, Q, H, y):
         mean = jnp.einsum("ij,nj->ni", A, mean)
         cov = jnp.einsum("ij,njk,lk->nil", A, cov, A) + Q[None]
-        R = self._R(mean.dtype)
-        S = jnp.einsum("ij,njk,lk->nil", H, cov, H) + R[None]
-        PHt = jnp.einsum("nij,kj->nik", cov, H)
-        K = solve_spd(S, jnp.swapaxes(PHt, -1, -2))  # (n, 2, d) = S⁻¹ H P (S = H P Hᵀ + R, R ≻ 0)
-        K = jnp.swapaxes(K, -1, -2)
-        innovation = y - jnp.einsum("ij,nj->ni", H, mean)
-        mean = mean + jnp.einsum("nij,nj->ni", K, innovation)
-        # Joseph form: stays symmetric positive semidefinite over long runs.
-        I_KH = jnp.eye(mean.shape[-1], dtype=mean.dtype)[None] - jnp.einsum("nij,jk->nik", K, H)
-        cov = jnp.einsum("nij,njk,nlk->nil", I_KH, cov, I_KH) + jnp.einsum("nij,jk,nlk->nil", K, R, K)
-        return mean, cov
+        return _measurement_update(mean, cov, H, self._R(mean.dtype), y)
 
     def update(self, state: KalmanState, q: Float[Array, " n"], qdot: Float[Array, " n"]) -> KalmanState:
         r"""Predict one sample and update with the measurement $[q, \dot q]$."""
@@ -145,25 +135,51 @@ class KinematicKalmanFilter(eqx.Module):
         """
         dtype = state.mean.dtype
         A3, Q3 = self._model(dtype)
-        A = jnp.zeros((6, 6), dtype).at[:3, :3].set(A3).at[3:, 3:].set(jnp.eye(3, dtype=dtype))
-        Q = jnp.zeros((6, 6), dtype).at[:3, :3].set(Q3)
-        H = jnp.zeros((2, 6), dtype).at[0, 0].set(1.0).at[1, 1].set(1.0)
-        # Prior of this sample, then (when starting) the frozen copy := the prior (spec §4.4).
-        mean = jnp.einsum("ij,nj->ni", A, state.mean)
-        cov = jnp.einsum("ij,njk,lk->nil", A, state.cov, A) + Q[None]
-        begin = start & ~state.active
-        prior_s, prior_P = mean[:, :3], cov[:, :3, :3]
-        tiled = jnp.concatenate([jnp.concatenate([prior_P, prior_P], -1), jnp.concatenate([prior_P, prior_P], -1)], -2)
-        mean = jnp.where(begin, jnp.concatenate([prior_s, prior_s], -1), mean)
-        cov = jnp.where(begin, tiled, cov)
-        # Measurement update on the augmented state (the prediction was done above: identity model here).
-        y = jnp.stack([q, qdot], axis=-1)
-        mean, cov = self._predict_update(mean, cov, jnp.eye(6, dtype=dtype), jnp.zeros((6, 6), dtype), H, y)
-        active = state.active | begin
-        age = jnp.where(begin, 0, jnp.where(active, state.age + 1, 0))
-        done = active & (age >= self.lag)
-        new = SmootherState(mean, cov, active & ~done, jnp.where(done, 0, age).astype(jnp.int32))
-        return new, done, mean[:, 3:], mean[:, :3]
+        H3 = jnp.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]], dtype=dtype)
+        return _fixed_point_step(state, A3, Q3, H3, self._R(dtype), jnp.stack([q, qdot], axis=-1), start, self.lag)
+
+
+def _fixed_point_step(state: SmootherState, A3, Q3, H3, R, y, start, lag):
+    r"""One sample of the augmented fixed-point smoother (spec Ch.3 §4.4), for any linear measurement $y = H_3 s + v$.
+
+    The state is $[s_k, s_j]$ per coordinate (the running filter and the frozen copy of the fixed point $j$);
+    the copy has an identity model and no process noise, so after `lag` samples its mean is the smoothed
+    $\hat s_{j|j+L}$. One implementation for `KinematicKalmanFilter.smoother_update` (position and velocity
+    measured) and `SignalSmoother` (one signal measured).
+
+    Returns:
+        `(state, done, smoothed, filtered)` as `KinematicKalmanFilter.smoother_update`.
+    """
+    dtype = state.mean.dtype
+    A = jnp.zeros((6, 6), dtype).at[:3, :3].set(A3).at[3:, 3:].set(jnp.eye(3, dtype=dtype))
+    Q = jnp.zeros((6, 6), dtype).at[:3, :3].set(Q3)
+    H = jnp.zeros((H3.shape[0], 6), dtype).at[:, :3].set(H3)
+    # Prior of this sample, then (when starting) the frozen copy := the prior (spec §4.4).
+    mean = jnp.einsum("ij,nj->ni", A, state.mean)
+    cov = jnp.einsum("ij,njk,lk->nil", A, state.cov, A) + Q[None]
+    begin = start & ~state.active
+    prior_s, prior_P = mean[:, :3], cov[:, :3, :3]
+    tiled = jnp.concatenate([jnp.concatenate([prior_P, prior_P], -1), jnp.concatenate([prior_P, prior_P], -1)], -2)
+    mean = jnp.where(begin, jnp.concatenate([prior_s, prior_s], -1), mean)
+    cov = jnp.where(begin, tiled, cov)
+    mean, cov = _measurement_update(mean, cov, H, R, y)
+    active = state.active | begin
+    age = jnp.where(begin, 0, jnp.where(active, state.age + 1, 0))
+    done = active & (age >= lag)
+    new = SmootherState(mean, cov, active & ~done, jnp.where(done, 0, age).astype(jnp.int32))
+    return new, done, mean[:, 3:], mean[:, :3]
+
+
+def _measurement_update(mean, cov, H, R, y):
+    """Kalman measurement update of a batch `(n, s)` of states with one `H`, `R` (Joseph form for the covariance)."""
+    S = jnp.einsum("ij,njk,lk->nil", H, cov, H) + R[None]
+    PHt = jnp.einsum("nij,kj->nik", cov, H)
+    K = jnp.swapaxes(solve_spd(S, jnp.swapaxes(PHt, -1, -2)), -1, -2)  # P Hᵀ S⁻¹ (S = H P Hᵀ + R, R ≻ 0)
+    mean = mean + jnp.einsum("nij,nj->ni", K, y - jnp.einsum("ij,nj->ni", H, mean))
+    # Joseph form: stays symmetric positive semidefinite over long runs.
+    I_KH = jnp.eye(mean.shape[-1], dtype=mean.dtype)[None] - jnp.einsum("nij,jk->nik", K, H)
+    cov = jnp.einsum("nij,njk,nlk->nil", I_KH, cov, I_KH) + jnp.einsum("nij,jk,nlk->nil", K, R, K)
+    return mean, cov
 
 
 class SignalSmoother(eqx.Module):
@@ -220,22 +236,7 @@ class SignalSmoother(eqx.Module):
         """
         dtype = state.mean.dtype
         A3, Q3 = _discrete_model(self.dt, self.jerk_intensity, dtype)
-        A = jnp.zeros((6, 6), dtype).at[:3, :3].set(A3).at[3:, 3:].set(jnp.eye(3, dtype=dtype))
-        Q = jnp.zeros((6, 6), dtype).at[:3, :3].set(Q3)
-        mean = state.mean[0] @ A.T
-        cov = A @ state.cov[0] @ A.T + Q
-        begin = start & ~state.active
-        tiled = jnp.block([[cov[:3, :3], cov[:3, :3]], [cov[:3, :3], cov[:3, :3]]])
-        mean = jnp.where(begin, jnp.concatenate([mean[:3], mean[:3]]), mean)
-        cov = jnp.where(begin, tiled, cov)
-        H = jnp.zeros((6,), dtype).at[0].set(1.0)
-        S = H @ cov @ H + self.measurement_std**2
-        K = cov @ H / S
-        mean = mean + K * (y - H @ mean)
-        I_KH = jnp.eye(6, dtype=dtype) - jnp.outer(K, H)
-        cov = I_KH @ cov @ I_KH.T + self.measurement_std**2 * jnp.outer(K, K)  # Joseph form
-        active = state.active | begin
-        age = jnp.where(begin, 0, jnp.where(active, state.age + 1, 0))
-        done = active & (age >= self.lag)
-        new = SmootherState(mean[None], cov[None], active & ~done, jnp.where(done, 0, age).astype(jnp.int32))
-        return new, done, mean[3:], mean[:3]
+        H3 = jnp.array([[1.0, 0.0, 0.0]], dtype=dtype)
+        R = jnp.reshape(self.measurement_std**2, (1, 1)).astype(dtype)
+        new, done, smoothed, filtered = _fixed_point_step(state, A3, Q3, H3, R, jnp.reshape(y, (1, 1)).astype(dtype), start, self.lag)
+        return new, done, smoothed[0], filtered[0]
