@@ -46,6 +46,7 @@ def test_quick_report_has_figure_table_claims_and_proposals(tmp_path, monkeypatc
     assert json.loads((tmp_path / "report.json").read_text())["quick"] is True
 
 
+@pytest.mark.slow  # 40 s; `.ci/run`'s quick reproduce runs two jobs end to end
 def test_parallel_jobs_write_the_same_report_rows(tmp_path, monkeypatch):
     monkeypatch.setattr(_reproduce, "available_scenarios", lambda: ["e2.2-baseline-surface", "e2.1-arclf-nominal"])
     report = reproduce(tmp_path, quick=True, jobs=2)

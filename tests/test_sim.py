@@ -237,6 +237,7 @@ def test_unroll_gives_identical_results():
     np.testing.assert_array_equal(np.asarray(a.xs), np.asarray(b.xs))
 
 
+@pytest.mark.slow  # 40 s; test_tuning checks the checkpoint modes' gradients in the fast suite
 def test_checkpoint_modes_give_identical_gradients():
     from qpclbf_jax.controllers import QPARCLF
 
