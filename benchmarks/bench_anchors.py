@@ -52,15 +52,17 @@ def batch(cells):
     return np.tile(dth, reps)[:cells], np.tile(db, reps)[:cells]
 
 
-def library_w1(t_final):
+def library_surface(adaptive, t_final):
+    """The library's vmapped surface (RMSEx, RMSu per cell): QP-CLF (W1) or, with `adaptive`, QP-ARCLF (W2)."""
     from qpclbf_jax import jit, simulate
     from qpclbf_jax.certificates import rapid_exponential_clf
-    from qpclbf_jax.controllers import QPCLF
+    from qpclbf_jax.controllers import QPARCLF, QPCLF
     from qpclbf_jax.plants import InvertedPendulum
     from qpclbf_jax.sim import SinusoidReference
 
-    ctrl = QPCLF(reference=SinusoidReference(0.5, 1.0), model=InvertedPendulum(), clf=rapid_exponential_clf(jnp.eye(2), GAMMA),
-                 robust_gain=ROBUST_GAIN, slack_weight=100.0, u_max=3.0)
+    common = dict(reference=SinusoidReference(0.5, 1.0), model=InvertedPendulum(), clf=rapid_exponential_clf(jnp.eye(2), GAMMA),
+                  robust_gain=ROBUST_GAIN, slack_weight=100.0, u_max=3.0)
+    ctrl = (QPARCLF(**common, eta_a=1.0, eta_b=1.0, theta0=jnp.array([1.0, -1.0])) if adaptive else QPCLF(**common))
     steps = int(round(t_final / DT))
 
     def cell(a, b):
@@ -75,24 +77,6 @@ def hand_w1(t_final):
     from qpclbf_jax.testing import straight_line_clf_surface
 
     return jit(lambda a, b: straight_line_clf_surface(1.0 + a, 1.0 + b, t_final=t_final, dt=DT, gamma=GAMMA, robust_gain=ROBUST_GAIN))
-
-
-def library_w2(t_final):
-    from qpclbf_jax import jit, simulate
-    from qpclbf_jax.certificates import rapid_exponential_clf
-    from qpclbf_jax.controllers import QPARCLF
-    from qpclbf_jax.plants import InvertedPendulum
-    from qpclbf_jax.sim import SinusoidReference
-
-    ctrl = QPARCLF(reference=SinusoidReference(0.5, 1.0), model=InvertedPendulum(), clf=rapid_exponential_clf(jnp.eye(2), GAMMA),
-                   robust_gain=ROBUST_GAIN, slack_weight=100.0, u_max=3.0, eta_a=1.0, eta_b=1.0, theta0=jnp.array([1.0, -1.0]))
-    steps = int(round(t_final / DT))
-
-    def cell(a, b):
-        m = simulate(InvertedPendulum().perturbed(a, b), ctrl, jnp.zeros(2), t_final=t_final, dt=DT, save_every=steps).metrics
-        return m.rmse[0], m.rms_u[0]
-
-    return jit(jax.vmap(cell))
 
 
 def numba_w1(parallel):
@@ -161,7 +145,7 @@ def _devices_multiple(cells, shard):
 def w1_section(cells, t_final, rounds, parallel_numba=False, shard=False):
     cells = _devices_multiple(cells, shard)
     dth, db = batch(cells)
-    lib, hand = library_w1(t_final), hand_w1(t_final)
+    lib, hand = library_surface(False, t_final), hand_w1(t_final)
     args = (jnp.asarray(dth), jnp.asarray(db))
     if shard:
         from jax.sharding import Mesh, NamedSharding, PartitionSpec
@@ -197,7 +181,7 @@ def w2_section(t_final, rounds, parallel_numba=False, shard=False):
 
     cells = _devices_multiple(121, shard)
     dth, db = batch(cells)
-    lib = library_w2(t_final)
+    lib = library_surface(True, t_final)
     args = (jnp.asarray(dth), jnp.asarray(db))
     if shard:
         from jax.sharding import Mesh, NamedSharding, PartitionSpec
