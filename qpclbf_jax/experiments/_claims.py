@@ -46,6 +46,37 @@ def events_in_horizon(scenario, kind: str = "push") -> bool:
     return any(d["type"] == kind and d["start"] < scenario.simulation["t_final"] for d in scenario.disturbances)
 
 
+def enters_and_stays(t, norm, radius, t_enter=None):
+    """Whether a trajectory's `norm(t)` enters the ball of `radius` and stays in it (a theorem's ultimate bound).
+
+    Returns ``(held, detail)`` for :func:`_claim`. With `t_enter` (the time the theorem gives) the check is
+    ``norm <= radius`` at every sample with ``t >= t_enter``; without it, the first entry after which the
+    trajectory never leaves. `radius` may be an array over time (a bound evaluated along the run). A run
+    that never enters is NOT held; a non-finite trajectory is NOT held (a diverged run is not inside any ball).
+    """
+    t = np.asarray(t, dtype=float)
+    norm = np.asarray(norm, dtype=float)
+    radius = np.broadcast_to(np.asarray(radius, dtype=float), norm.shape)
+    if not np.all(np.isfinite(norm)):
+        return False, "the trajectory is not finite (diverged)"
+    inside = norm <= radius
+    if t_enter is not None:
+        window = t >= t_enter
+        if not np.any(window):
+            return None, f"no sample after t = {t_enter:.3g} s"
+        held = bool(np.all(inside[window]))
+        worst = float(np.max(norm[window] - radius[window]))
+        return held, (f"max over t >= {t_enter:.3g} s of (norm - radius) = {worst:.3g} "
+                      f"(radius {float(np.min(radius[window])):.3g}..{float(np.max(radius[window])):.3g})")
+    outside = np.flatnonzero(~inside)
+    if outside.size == 0:
+        return True, f"inside from t = {t[0]:.3g} s (radius {float(np.min(radius)):.3g})"
+    last_out = outside[-1]
+    if last_out == t.size - 1:
+        return False, f"outside at the end: norm {norm[-1]:.3g} > radius {radius[-1]:.3g}"
+    return True, f"enters at t = {t[last_out + 1]:.3g} s and stays (final norm {norm[-1]:.3g}, radius {radius[-1]:.3g})"
+
+
 def claim_verdict(claim: dict) -> str:
     """'held', 'NOT held' or 'not tested'."""
     return {True: "held", False: "NOT held", None: "not tested"}[claim["held"]]
