@@ -93,12 +93,18 @@ def count_claims(claims: list[dict]) -> dict:
 
 
 def _input_bound_claims(scenario, output):
+    """|u| <= u_max per variant: a sanity check where the bound rows are hard (or u is clipped), a finding where
+    the controller relaxes them with a slack (Ch.4's torque rows of (4.66), weighted by `torque_slack_weight`)."""
     claims = []
     for variant in scenario.variants:
         res = output["results"][variant["label"]]
         peak = float(np.nanmax(res["peak_u"]))
-        claims.append(_claim(f"'{variant['label']}': |u| <= u_max = {variant['u_max']} at every sample (the QP's control-bound rows)",
-                             peak <= variant["u_max"] * (1 + 1e-9), f"max peak |u| = {peak:.6g}", kind="construction"))
+        soft = "torque_slack_weight" in variant
+        rows = (f"the QP's soft torque rows, slack weight {variant['torque_slack_weight']:g}" if soft
+                else "the QP's control-bound rows")
+        claims.append(_claim(f"'{variant['label']}': |u| <= u_max = {variant['u_max']} at every sample ({rows})",
+                             peak <= variant["u_max"] * (1 + 1e-9), f"max peak |u| = {peak:.6g}",
+                             kind="finding" if soft else "construction"))
     return claims
 
 
