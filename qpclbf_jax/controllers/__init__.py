@@ -10,8 +10,6 @@ from ._backstepping import (
     to_z as to_z,
 )
 from ._base import AbstractController as AbstractController, Diagnostics as Diagnostics
-from ._baselines_ch2 import QPCLBF as QPCLBF, QPCLF as QPCLF
-from ._cl_qp_clbf_ch5 import CLDiscreteState as CLDiscreteState, SmootherCLQPCLBF as SmootherCLQPCLBF
 from ._fcl_qp_clbf import (
     FCLQPCLBF as FCLQPCLBF,
     FCLState as FCLState,
@@ -35,4 +33,6 @@ from ._qp_controller import (
     QPController as QPController,
 )
 from ._qp_irclf import QPIRCLF as QPIRCLF, ActiveSpaceState as ActiveSpaceState, error_state_clf as error_state_clf
-from ._qp_rclf_ch3 import QPRCLF as QPRCLF, AdaptiveQPRCLF as AdaptiveQPRCLF
+from ._qp_rclf import QPRCLF as QPRCLF, AdaptiveQPRCLF as AdaptiveQPRCLF
+from ._siso_clf_baselines import QPCLBF as QPCLBF, QPCLF as QPCLF
+from ._smoother_cl_qp_clbf import CLDiscreteState as CLDiscreteState, SmootherCLQPCLBF as SmootherCLQPCLBF

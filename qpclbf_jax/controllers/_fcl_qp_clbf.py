@@ -133,8 +133,8 @@ def _check_gain_scalar(owner, name, value, positive=True, allow_inf=False):
         raise ValueError(f"{owner}.{name} must be {'> 0' if positive else '>= 0'}{' (inf allowed)' if allow_inf else ' and finite'}, got {v}.")
 
 
-class _Ch5Outer(eqx.Module):
-    """Shared pieces of the two Chapter 5 controllers (a helper, not a controller)."""
+class _IsolatedOuterLayer(eqx.Module):
+    """Shared outer layer (CLF, TEB term, barrier rows, QP) of the two isolated-plant CLBF controllers (a helper, not a controller)."""
 
     reference: AbstractReference
     model: AbstractIsolatedPlant
@@ -336,9 +336,9 @@ class FCLQPCLBF(AbstractController):
         _check_outer("FCLQPCLBF", self.model, self.clf, self.u_max, self.slack_weight, self.barrier_lower,
                      self.barrier_upper, self.barrier_gains, self.theta0, self.law.num_parameters)
 
-    def _outer(self) -> _Ch5Outer:
-        return _Ch5Outer(self.reference, self.model, self.clf, self.u_max, self.slack_weight, self.barrier_lower,
-                         self.barrier_upper, self.barrier_gains, self.enforce_barriers)
+    def _outer(self) -> _IsolatedOuterLayer:
+        return _IsolatedOuterLayer(self.reference, self.model, self.clf, self.u_max, self.slack_weight, self.barrier_lower,
+                                   self.barrier_upper, self.barrier_gains, self.enforce_barriers)
 
     def measure(self, t, x):
         """The state the controller reads: $X = x + $ noise$(t)$."""

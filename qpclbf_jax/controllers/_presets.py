@@ -52,7 +52,7 @@ def qp_clf(reference: AbstractReference, model: AbstractSecondOrderPlant, clf: R
 
     $K_r\lVert L_GV\rVert$ on $v$ is $(K_r/\lvert b_0\rvert)\lVert L_gV\rVert$ on $u$.
     """
-    from ._baselines_ch2 import QPCLF
+    from ._siso_clf_baselines import QPCLF
 
     QPCLF(reference=reference, model=model, clf=clf, robust_gain=robust_gain, slack_weight=slack_weight, u_max=u_max, b0=b0)  # validates
     return QPController(

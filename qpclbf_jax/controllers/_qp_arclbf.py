@@ -26,8 +26,8 @@ from ..certificates import RESCLF
 from ..laws import HistoryStack
 from ..sim._signals import AbstractReference
 from ._base import AbstractController
-from ._baselines_ch2 import _check_positive
-from ._ch2_outer import make_diagnostics, outer_layer, tracking_error_state, velocity_zcbf_interval
+from ._siso_clf_baselines import _check_positive
+from ._siso_outer_layer import make_diagnostics, outer_layer, tracking_error_state, velocity_zcbf_interval
 
 
 def _safe_norm(v):

@@ -39,8 +39,8 @@ from ..laws import HistoryStack
 from ..plants._base import AbstractSecondOrderPlant
 from ..sim._signals import AbstractReference
 from ._base import AbstractController
-from ._baselines_ch2 import _check_positive
-from ._ch2_outer import make_diagnostics, outer_layer, tracking_error_state
+from ._siso_clf_baselines import _check_positive
+from ._siso_outer_layer import make_diagnostics, outer_layer, tracking_error_state
 
 
 PAIRINGS = ("interval", "midpoint", "backward")

@@ -28,7 +28,7 @@ Options beyond the literal thesis (static fields, literal reading by default):
 All controller states are discrete (`ActiveSpaceState`): the CL term is too stiff for an explicit
 integrator at 1 ms (spec §4.5), and the thesis's laws run at the sample rate.
 
-The baselines of Remark 14 (`controllers/_qp_rclf_ch3.py`) share `active_space_sample` with
+The baselines of Remark 14 (`controllers/_qp_rclf.py`) share `active_space_sample` with
 `estimate="physical"` (CL on $\vartheta$ only) or `estimate="none"` (nominal model), and a constant $K_r$.
 """
 

@@ -15,7 +15,7 @@ import numpy as np
 
 from .._compile import filter_jit
 from ..controllers._qp_irclf import QPIRCLF, RECORDING_RULES, U_LOOPS, error_state_clf
-from ..controllers._qp_rclf_ch3 import QPRCLF, AdaptiveQPRCLF
+from ..controllers._qp_rclf import QPRCLF, AdaptiveQPRCLF
 from ..estimators import KinematicKalmanFilter
 from ..laws._concurrent_learning import ConcurrentLearning
 from ..laws._robust_gain import AdaptiveRobustGain

@@ -15,7 +15,7 @@ import numpy as np
 
 from .._compile import jit
 from ..certificates import quadratic_clf
-from ..controllers._cl_qp_clbf_ch5 import SmootherCLQPCLBF
+from ..controllers._smoother_cl_qp_clbf import SmootherCLQPCLBF
 from ..controllers._fcl_qp_clbf import (
     FCLQPCLBF,
     ParameterErrorBound,

@@ -9,7 +9,7 @@ from ..certificates import RESCLF
 from ..plants._base import AbstractSecondOrderPlant
 from ..sim._signals import AbstractReference
 from ._base import AbstractController
-from ._ch2_outer import make_diagnostics, outer_layer, tracking_error_state, velocity_zcbf_interval
+from ._siso_outer_layer import make_diagnostics, outer_layer, tracking_error_state, velocity_zcbf_interval
 
 
 def _check_positive(owner, name, value, allow_zero=False):

@@ -22,7 +22,7 @@ from ..laws._history_stack import HistoryStack
 from ..plants._mass_damper import AbstractIsolatedPlant
 from ..sim._signals import AbstractDisturbance, AbstractReference
 from ._base import AbstractController
-from ._fcl_qp_clbf import _Ch5Outer, _check_outer
+from ._fcl_qp_clbf import _IsolatedOuterLayer, _check_outer
 
 
 class CLDiscreteState(eqx.Module):
@@ -69,9 +69,9 @@ class SmootherCLQPCLBF(AbstractController):
         _check_outer("SmootherCLQPCLBF", self.model, self.clf, self.u_max, self.slack_weight, self.barrier_lower,
                      self.barrier_upper, self.barrier_gains, self.theta0, self.law.num_parameters)
 
-    def _outer(self) -> _Ch5Outer:
-        return _Ch5Outer(self.reference, self.model, self.clf, self.u_max, self.slack_weight, self.barrier_lower,
-                         self.barrier_upper, self.barrier_gains, self.enforce_barriers)
+    def _outer(self) -> _IsolatedOuterLayer:
+        return _IsolatedOuterLayer(self.reference, self.model, self.clf, self.u_max, self.slack_weight, self.barrier_lower,
+                                   self.barrier_upper, self.barrier_gains, self.enforce_barriers)
 
     def measure(self, t, x):
         """The state the controller reads."""
