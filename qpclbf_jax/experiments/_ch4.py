@@ -256,6 +256,101 @@ def true_lumps(controller: BacksteppingTVRQP, plant, disturbance, traj):
     return jit(jax.vmap(one))(traj.ts, traj.xs, traj.us, traj.discrete_states)
 
 
+def collocated_disturbance(model: StrictFeedbackModel, plant, disturbance, traj):
+    r"""$D = \ddot q_n - f_{k,n}(z) - b_0u_n$ at the saved samples: the true lumped disturbance of the collocated step (4.57).
+
+    The true plant's acceleration (with $d(t)$) against the nominal model's, at the applied torque; the $D$ of Lemma 2
+    and Theorem 5 that $\hat D$ (4.61) estimates.
+    """
+    n = plant.num_dof
+
+    def one(t, x, u):
+        d = jnp.zeros((n,), x.dtype) if disturbance is None else disturbance(t).astype(x.dtype)
+        qddot = plant.accelerations(x[:n], x[n:], u, d)
+        return qddot[-1] - model.known_functions(to_z(x))[-1] - model.input_gain().astype(x.dtype) * u[0]
+
+    return jit(jax.vmap(one))(traj.ts, traj.xs, traj.us)
+
+
+def theorem6_bounds(controller: BacksteppingTVRQP, traj, lumps, state_part, kappa_split=0.5):
+    r"""Theorem 6's $\kappa_i$, $E_i$, $B_i$ (4.77)–(4.116) and the envelope (4.81) along one run, JSON-ready.
+
+    What the thesis does not give is estimated from the run (and said so in the claims): the ideal weights $P_s$ are the
+    least-squares fit of $\Phi_s(z(t))^TP_s$ to the lump's state part (the lump with $d = 0$) over the saved samples
+    (truncated SVD, relative cut-off 1e-8); $\bar\varepsilon_{f,s} + \bar d_s$ is the largest $|$lump $- \Phi_s^TP_s|$ (the
+    whole lump, with its disturbance part: what the network cannot represent); $\lambda_{min}(H_s)$ is the final stack's.
+    Without networks $P = 0$ and $\bar\varepsilon + \bar d$ is the largest $|$lump$|$.
+    """
+    from ..certificates._convergence_bounds import backstepping_cascade
+
+    ds = traj.discrete_states
+    ts = np.asarray(traj.ts)
+    errors, gains = np.asarray(ds.errors), np.asarray(ds.theta.robust_gains)
+    lumps = np.asarray(lumps)
+    finite = np.all(np.isfinite(lumps), axis=1) & np.all(np.isfinite(errors), axis=1)
+    common = dict(error_gains=np.asarray(controller.gains), clf_rate=float(controller.clf_rate), widths=np.asarray(controller.widths),
+                  gain_rates=np.asarray(controller.gain_rates), gain_leakage=np.asarray(controller.gain_leakage),
+                  kappa_split=kappa_split)
+    out = {}
+    if controller.networks is not None:
+        phi = np.asarray(jit(jax.vmap(controller.networks.features))(to_z(traj.xs)))  # (T, k, nf1)
+        ideal, lumped = [], []
+        for s in range(lumps.shape[1]):  # 2n-1 small least-squares fits, one per network
+            P = np.linalg.lstsq(phi[finite, s], np.asarray(state_part)[finite, s], rcond=1e-8)[0]
+            ideal.append(P)
+            lumped.append(float(np.max(np.abs(lumps[finite, s] - phi[finite, s] @ P))))
+        ideal = np.stack(ideal)
+        weight_errors = np.linalg.norm(np.asarray(ds.theta.weights) - ideal[None], axis=-1)  # (T, k)
+        final_stacks = jax.tree_util.tree_map(lambda a: a[-1], ds.stacks)
+        info = np.asarray(jax.vmap(lambda st: st.information())(final_stacks))
+        eig = np.linalg.eigvalsh(info)
+        info_min = np.maximum(eig[:, 0], 0.0)
+        gamma = 1.0 / float(controller.adaptation_gain)  # V_i carries Gamma; the law (4.51) multiplies by Gamma^-1
+        cascade = backstepping_cascade(ts[finite], errors[finite], gains[finite], lumped_bounds=lumped, gamma=gamma,
+                                       weight_leakage=float(controller.leakage), information_min=info_min,
+                                       weight_errors=weight_errors[finite], ideal_weight_norms=np.linalg.norm(ideal, axis=-1),
+                                       **common)
+        out.update(ideal_weight_norm=np.linalg.norm(ideal, axis=-1).tolist(), information_min=info_min.tolist(),
+                   information_max=eig[:, -1].tolist(), stack_count=np.asarray(final_stacks.count).tolist())
+    else:
+        lumped = [float(np.max(np.abs(lumps[finite, s]))) for s in range(lumps.shape[1])]
+        cascade = backstepping_cascade(ts[finite], errors[finite], gains[finite], lumped_bounds=lumped, **common)
+    c = {k: np.asarray(v) for k, v in cascade.items()}
+    abs_e = np.abs(errors[finite]).T  # (2n, T)
+    out.update(
+        steps=list(range(1, errors.shape[1] + 1)), kappa_split=kappa_split, networks=controller.networks is not None,
+        lumped_bound=lumped, kappa=c["kappa"].tolist(), ideal_gain=c["ideal_gain"].tolist(), xi0=c["xi0"].tolist(),
+        drive_max=np.max(c["drive"], axis=1).tolist(), bound_sup=c["bound_sup"].tolist(),
+        settling_time=c["settling_time"].tolist(), max_abs_error=np.max(abs_e, axis=1).tolist(),
+        final_abs_error=abs_e[:, -1].tolist(), gain_bound=float(controller.gain_bound), finite_samples=int(finite.sum()),
+        samples=int(finite.size), horizon=float(ts[-1]),
+    )
+    out.update(theorem6_verdicts(ts[finite], abs_e, c))
+    return out
+
+
+def theorem6_verdicts(t, abs_errors, cascade) -> dict:
+    """Per step: |e_i| inside the envelope (4.81) at every sample, and inside B_i(t) (4.84) after t* (or eventually).
+
+    The verdicts need the whole series (enter and stay), so they are decided where the series is and kept as numbers.
+    `abs_errors` is `(2n, T)`; `cascade` is `backstepping_cascade`'s output.
+    """
+    from ._claims import enters_and_stays
+
+    t = np.asarray(t, float)
+    abs_errors = np.asarray(abs_errors, float)
+    envelope, bounds = [], []
+    for j in range(abs_errors.shape[0]):
+        envelope.append(enters_and_stays(t, abs_errors[j], np.asarray(cascade["envelope"][j]), t_enter=float(t[0])))
+        t_enter = float(cascade["settling_time"][j])
+        bounds.append(enters_and_stays(t, abs_errors[j], np.asarray(cascade["bound"][j]),
+                                       t_enter=t_enter if t_enter <= t[-1] else None))
+    return {"envelope_held": [h for h, _ in envelope], "envelope_detail": [d for _, d in envelope],
+            "envelope_ratio_max": np.max(abs_errors / np.asarray(cascade["envelope"]), axis=1).tolist(),
+            "bound_held": [h for h, _ in bounds], "bound_detail": [d for _, d in bounds],
+            "bound_min": np.min(np.asarray(cascade["bound"]), axis=1).tolist()}
+
+
 def _to_numpy(metrics):
     import dataclasses
 
@@ -471,6 +566,19 @@ def run_table(scenario, out_dir: Path, progress):
                         np.asarray(controller.weight_bound), (weights.shape[1],)) * np.sqrt(1 + float(controller.weight_tolerance))).tolist(),
                 )
                 run.update(lumps=lumps, estimates=est)
+                # Theorem 6 is stated for the controller with the networks' law (4.51); without networks it is not
+                # evaluated (its lumps would cost one more compile of the nested JVPs).
+                start = time.perf_counter()
+                res["theorem6"] = theorem6_bounds(controller, traj, lumps, state_part)
+                timings[variant["label"]]["theorem6_seconds"] = time.perf_counter() - start
+            D = np.asarray(collocated_disturbance(controller.model, plant, disturbance, traj))
+            eps_D = D - np.asarray(ds.disturbance_estimate)
+            res["remark25"] = {"max_abs_D": float(np.nanmax(np.abs(D))), "max_abs_D_error": float(np.nanmax(np.abs(eps_D))),
+                               "Kb0": float(controller.Kb0), "alpha_h": float(controller.alpha_h)}
+        else:  # the plain ZCBF of the baseline: Lemma 2 / Remark 26 with K_cons = 0
+            D = np.asarray(collocated_disturbance(controller.model, plant, disturbance, traj))
+            res["lemma2"] = {"max_abs_D": float(np.nanmax(np.abs(D))), "alpha_h": float(controller.alpha_h),
+                             "alpha_hdot": float(controller.alpha_hdot), "constant_gain": 0.0}
         runs[variant["label"]] = run
         results[variant["label"]] = res
         progress(f"  RMS e1 {table['rms_e1']:.4g} rad, RMS u2 {table['rms_u2']:.4g} N m, |z3|max {table['z3_max']:.4g} rad")
@@ -632,6 +740,13 @@ def _table_claims(scenario, output):
                     kind="construction",
                 )
             )
+        if "theorem6" in p:
+            claims += _theorem6_claims(tag, p["theorem6"])
+        elif "remark25" in p:
+            claims.append(_claim(f"Theorem 6's bounds (4.77)-(4.116), {tag}", None,
+                                 "not evaluated without networks: the theorem is stated with the weight law (4.51)"))
+        if "remark25" in p:
+            claims.append(_remark25_claim(tag, p))
         if "estimate_rms_error_last_quarter" in p:
             first, last = np.asarray(p["estimate_rms_error_first_quarter"]), np.asarray(p["estimate_rms_error_last_quarter"])
             claims.append(
@@ -642,7 +757,98 @@ def _table_claims(scenario, output):
                     f"lump RMS {np.round(p['lump_rms'], 3).tolist()}",
                 )
             )
+    if "lemma2" in b:
+        claims.append(_lemma2_claim(base, b))
     return claims
+
+
+def _fmt(values, digits=3):
+    return "[" + ", ".join(f"{v:.{digits}g}" for v in values) + "]"
+
+
+def _theorem6_claims(tag, t6):
+    """Theorem 6 on one run: the envelope (4.81) at every sample, the bounds B_i (4.84), and two of its hypotheses."""
+    steps = t6["steps"]
+    estimated = ("estimated from the run (the thesis gives neither): eps_f + d-bar = max|lump - Phi^T P| with P the "
+                 "least-squares fit of the lump's state part" if t6["networks"] else
+                 "estimated from the run (the thesis gives neither): eps_f + d-bar = max|lump| (no networks, P = 0)")
+    per_step = "; ".join(f"i={i}: kappa {k:.3g}, E-bar {e:.3g}, max|e| {m:.3g}, max |e|/envelope {r:.2g}"
+                         for i, k, e, m, r in zip(steps, t6["kappa"], t6["drive_max"], t6["max_abs_error"],
+                                                  t6["envelope_ratio_max"], strict=True))
+    lost = "" if t6["finite_samples"] == t6["samples"] else f" (only the {t6['finite_samples']} of {t6['samples']} samples before the run diverged)"
+    claims = [_claim(
+        f"Theorem 6, (4.81)/(4.92)/(4.100)/(4.108)/(4.115): every |e_i(t)| <= sqrt(c_max/c_min) ||xi_i(0)|| exp(-kappa_i t/2) "
+        f"+ sqrt(2 E-bar_i/(kappa_i c_min)) at every sample, i = 1..{steps[-1]}, {tag}",
+        all(h is True for h in t6["envelope_held"]),
+        f"{per_step}{lost}. kappa_i of (4.79)/(4.90)/(4.99)/(4.107)/(4.114) with the run's gains; E-bar_i = the largest "
+        f"E_i(t) of (4.77)/(4.89)/(4.98)/(4.103)/(4.107)/(4.114) along the run; {estimated} "
+        f"({_fmt(t6['lumped_bound'])} for steps 2..{steps[-1]}); the ideal gains k* of (4.69) chain B_{{i+1}}",
+    )]
+    bound_txt = "; ".join(f"i={i}: t* {ts:.3g} s, B in [{lo:.3g}, {hi:.3g}], {d}"
+                          for i, ts, lo, hi, d in zip(steps, t6["settling_time"], t6["bound_min"], t6["bound_sup"],
+                                                      t6["bound_detail"], strict=True))
+    held = t6["bound_held"]
+    claims.append(_claim(
+        f"Theorem 6, (4.84)/(4.94)/(4.102)/(4.110)/(4.116): every |e_i| is inside B_i(t) after the time t* the envelope (4.81) "
+        f"implies (or, when t* is past the horizon {t6['horizon']:.3g} s, enters and stays), {tag}",
+        None if any(h is None for h in held) else all(held),
+        f"{bound_txt}. kappa_i2 = {t6['kappa_split']:g} kappa_i (the thesis leaves the split of (4.82) free); the same run "
+        f"estimates as the envelope",
+    ))
+    kmax = t6["gain_bound"]
+    over = [i for i, k in zip(steps, t6["ideal_gain"], strict=True) if k > kmax]
+    claims.append(_claim(
+        f"Theorem 6's hypothesis (the projection step of (4.75)-(4.113) needs k*_i inside Def. 16's set) and §4.7's "
+        f"'k_ri fluctuate around their true values (4.68)': every ideal gain k*_i <= k_r,max = {kmax:g}, {tag}",
+        not over,
+        f"k* of (4.69) with the run's estimates: {_fmt(t6['ideal_gain'])} for i = 1..{steps[-1]} "
+        f"({'above k_r,max at i = ' + str(over) if over else 'all inside'}); {estimated}",
+    ))
+    if t6["networks"]:
+        info = np.asarray(t6["information_min"])
+        claims.append(_claim(
+            f"Theorem 6's hypothesis H_s = sum_l Phi_l Phi_l^T > 0 (the stack at full rank n_f + 1, Remark 24): "
+            f"lambda_min(H_s) > 1e-12 lambda_max(H_s) at the end, every network, {tag}",
+            bool(np.all(info > 1e-12 * np.asarray(t6["information_max"]))),
+            f"lambda_min(H_s) {_fmt(info)}, lambda_max {_fmt(t6['information_max'])}, stored points {t6['stack_count']} "
+            f"(steps 2..{steps[-1]})",
+        ))
+    return claims
+
+
+def _approached(p, margin=0.1):
+    """Whether z_{2n-1} came within `margin` x the bound of the barrier (else a barrier claim is not tested)."""
+    return p["min_h"] <= margin * SAFE_BOUND
+
+
+def _remark25_claim(tag, p):
+    r = p["remark25"]
+    unknown_bound = r["max_abs_D_error"] > r["Kb0"]  # Theorem 5's K_b >= eps_D-bar fails: Remark 25's regime
+    tested = unknown_bound and _approached(p)
+    return _claim(
+        f"Remark 25: the TVRZCBF keeps |z3| <= 2π/5 with D unknown, even where Theorem 5's K_b >= eps_D-bar fails "
+        f"(K_b0 = {r['Kb0']:g} below the run's max|D - D-hat|), {tag}",
+        (p["min_h"] >= -1e-6) if tested else None,
+        ("" if tested else ("max|D - D-hat| <= K_b0: Theorem 5 alone covers the run; " if not unknown_bound
+                            else "the barrier was never approached (min h > 10 % of the bound); "))
+        + f"max|D - D-hat| = {r['max_abs_D_error']:.3g}, max|D| = {r['max_abs_D']:.3g}, min h = {p['min_h']:.3g}",
+    )
+
+
+def _lemma2_claim(label, b):
+    """Lemma 2 (Remark 26 with K_cons = 0): the plain ZCBF's violation of h is bounded by its disturbance."""
+    r = b["lemma2"]
+    # (4.60): h'' + a1 h' + a2 h >= -(|D|inf - K_cons); with real roots p1 p2 = a2 and h(0), h'(0) + p h(0) >= 0 the two
+    # first-order comparisons give h >= -(|D|inf - K_cons)/a2 (derived; the thesis states the bound on h'' + a1 h' + a2 h).
+    bound = max(r["max_abs_D"] - r["constant_gain"], 0.0) / r["alpha_h"]
+    violation = max(-b["min_h"], 0.0)
+    return _claim(
+        f"Lemma 2 / Remark 26 (constant robust gain K_cons = {r['constant_gain']:g}, the plain ZCBF of '{label}'): "
+        f"the violation max(-h) <= (||D||inf - K_cons)/alpha_h",
+        violation <= bound,
+        f"violation {violation:.3g} rad <= bound {bound:.3g} rad (||D||inf = {r['max_abs_D']:.3g} along the run, "
+        f"alpha_h = {r['alpha_h']:g}); the bound on h is derived from (4.60) with the real CBF roots",
+    )
 
 
 @register_claims("ch4-sweep-flexible-joint")

@@ -174,6 +174,32 @@ def settle_time(ts, values, tol):
     return float(ts[above[-1] + 1])
 
 
+def reference_rate(plant, controller, ts) -> dict:
+    r"""$\beta$ of (5.48) from quantities independent of the run's stack (spec §7), or {} for a law without $Y_f$.
+
+    $\lvert b\rvert$ and $\Theta$ are the plant's true (Table 5.1) values, $P$, $\eta$, $\Gamma$ the controller's, and the
+    excitation $ZZ^T$ is modelled from the reference: $Y_f$ (5.32) along $X = X_d(t)$ (perfect tracking) on a 1 ms grid
+    over the run's horizon, and $ZZ^T \approx m\cdot\mathrm{mean}_t(Y_fY_f^T)$ with $m$ the stack's capacity (m points spread
+    over the horizon; [P]: the thesis gives no value for $ZZ^T$).
+    """
+    from ..certificates._convergence_bounds import fcl_rate, filtered_regressor_gram
+
+    law = getattr(controller, "law", None)
+    if not hasattr(law, "filter_constant"):
+        return {}
+    n = plant.order
+    grid = jnp.linspace(float(ts[0]), float(ts[-1]), int(round((float(ts[-1]) - float(ts[0])) / 1e-3)) + 1)
+    Xd = jax.vmap(lambda t: jnp.stack([d[0] for d in controller.reference.derivatives(t, n)[:n]]))(grid)
+    gram, _ = filtered_regressor_gram(grid, Xd, plant.regressor, law.filter_constant)
+    model_gram = law.capacity * gram
+    abs_b = jnp.abs(plant.b)
+    beta = fcl_rate(controller.clf.rate, controller.clf.P, abs_b, law.gamma, model_gram)
+    return {"beta_theorem7_reference": float(beta),
+            "reference_gram_eigenvalues": np.linalg.eigvalsh(np.asarray(model_gram)).tolist(),
+            "beta_theorem7_reference_terms": {"eta_lambda_min_P": float(controller.clf.rate * np.linalg.eigvalsh(np.atleast_2d(np.asarray(controller.clf.P)))[0]),
+                                              "lambda_min_H": float(2 * abs_b * np.linalg.eigvalsh(np.asarray(model_gram))[0])}}
+
+
 def analyse_case(plant, controller, traj):
     """The §10.3 metrics of one run, plus the Theorem 7 checks (W, log-W rate, beta)."""
     ts = np.asarray(traj.ts)
@@ -195,6 +221,7 @@ def analyse_case(plant, controller, traj):
     # Exponential rate of W from a least-squares fit of log W over [t_rank, T] (where W > 1e-14).
     sel = (ts >= (t_rank if np.isfinite(t_rank) else ts[-1])) & (W > 1e-14)
     rate = float(-np.polyfit(ts[sel], np.log(W[sel]), 1)[0]) if sel.sum() > 2 else float("nan")
+    beta_ref = reference_rate(plant, controller, ts)
     xs, us = np.asarray(traj.xs), np.asarray(traj.us)
     err = np.max(np.stack([a_err, b_err]), axis=0)
     h = np.asarray(traj.diagnostics.barrier)
@@ -207,7 +234,7 @@ def analyse_case(plant, controller, traj):
         "W0": float(W[0]), "W_final": float(W[-1]), "max_W_increase": float(dW.max()),
         "max_W_increase_relative": float(np.max(dW / np.maximum(W[:-1], 1e-300))),
         "max_W_increase_above_floor": float(np.max(dW[W[:-1] > 1e-6 * W[0]], initial=-np.inf)),
-        "max_W_dot": float(W_dot.max()), "log_W_rate": rate, "beta_theorem7_final_stack": beta,
+        "max_W_dot": float(W_dot.max()), "log_W_rate": rate, "beta_theorem7_final_stack": beta, **beta_ref,
         "time_full_rank": t_rank, "max_abs_u": float(np.abs(us).max()),
         "min_h": h.min(axis=0).tolist() if h.size else [],
         "time_min_h": float(ts[np.argmin(h.min(axis=1))]) if h.size else float("nan"),
@@ -411,9 +438,7 @@ def _case_claims(thesis_time, barriers: bool, exact_params: bool):
                                   r["max_W_increase_above_floor"] <= 1e-12 * r["W0"],
                                   f"largest increase while W > 1e-6 W0: {r['max_W_increase_above_floor']:.3g}; overall {r['max_W_increase']:.3g} "
                                   f"(W0 = {r['W0']:.3g}, W(T) = {r['W_final']:.3g}); max analytic W_dot at samples {r['max_W_dot']:.3g}"))
-                out.append(_claim(f"'{label}': log W decays at least linearly: rate > 0 and >= beta of (5.48) with the final stack",
-                                  r["log_W_rate"] > 0 and r["log_W_rate"] >= r["beta_theorem7_final_stack"],
-                                  f"fitted rate {r['log_W_rate']:.3g} 1/s after full rank at {r['time_full_rank']:.3g} s; beta = {r['beta_theorem7_final_stack']:.3g}"))
+                out.append(_beta_claim(label, r))
             else:
                 mh = min(r["min_h"]) if r["min_h"] else float("nan")
                 v = scenario.variants[0]
@@ -427,6 +452,24 @@ def _case_claims(thesis_time, barriers: bool, exact_params: bool):
         return out
 
     return claims
+
+
+def _beta_claim(label, r):
+    """Theorem 7 (5.48): the run's log-W rate against beta from Table 5.1's values and the reference's excitation."""
+    rate = r["log_W_rate"]
+    beta = r.get("beta_theorem7_reference")
+    if beta is None:
+        return _claim(f"'{label}': Theorem 7 (5.48): log W decays at rate >= beta", None, "no filtered regressor (not an FCL law)")
+    terms = r["beta_theorem7_reference_terms"]
+    return _claim(
+        f"'{label}': Theorem 7 (5.48): log W decays at rate >= beta evaluated from independent quantities (true |b| and "
+        f"Theta of Table 5.1, P, eta, Gamma, and Z Z^T modelled as m x mean(Y_f Y_f^T) along the reference)",
+        None if not np.isfinite(rate) else rate >= beta,
+        ("the stack never reached full rank inside the horizon (no rate fitted); " if not np.isfinite(rate) else "")
+        + f"fitted rate {rate:.3g} 1/s over [t_rank = {r['time_full_rank']:.3g} s, T]; beta (reference) = {beta:.3g} "
+        f"(min(eta lambda_min(P) = {terms['eta_lambda_min_P']:.3g}, lambda_min(H) = {terms['lambda_min_H']:.3g}) / max(...)); "
+        f"for comparison beta with the run's own final stack {r['beta_theorem7_final_stack']:.3g}",
+    )
 
 
 register_claims("ch5-case1-mass-damper")(_case_claims(20.0, False, True))
