@@ -11,8 +11,8 @@ The Chapter 4 step $i$ has the Lyapunov function $V_i = \tfrac12(e_i^2 + \tilde 
 and neither does any step of a controller run without networks: pass ``has_network=False`` and the weight terms vanish.
 """
 
+import jax
 import jax.numpy as jnp
-import numpy as np
 
 # max_x (|x| - x tanh x) = 0.2785: |e| - e tanh(e/a) <= 0.2785 a for every e and a > 0 (Polycarpou & Ioannou's
 # standard bound; the c_i of (4.75)-(4.113) "for some c_i > 0", spec §11).
@@ -120,7 +120,8 @@ def backstepping_cascade(t, errors, gains, *, error_gains, clf_rate, widths, gai
     if gains.shape != errors.shape:
         raise ValueError(f"backstepping_cascade: gains must have the shape of errors {errors.shape}, got {gains.shape}")
     if len(lumped_bounds) != m - 1:
-        raise ValueError(f"backstepping_cascade: lumped_bounds must have {m - 1} entries (steps 2..{m}), got {len(lumped_bounds)}")
+        raise ValueError(f"backstepping_cascade: lumped_bounds must have {m - 1} entries (steps 2..{m}), "
+                         f"got {len(lumped_bounds)}")
     networks = information_min is not None
     if networks and (weight_errors is None or ideal_weight_norms is None):
         raise ValueError("backstepping_cascade: weight_errors and ideal_weight_norms are required with information_min")
@@ -160,8 +161,9 @@ def backstepping_cascade(t, errors, gains, *, error_gains, clf_rate, widths, gai
 
 # --------------------------------------------------------------------------------------------- Theorem 7 (FCL)
 def fcl_rate(eta, clf_P, abs_b, gamma, gram):
-    r"""$\beta$ of (5.48): $\min(\eta\lambda_{min}(P), \lambda_{min}(H)) / \max(\lambda_{max}(P), \lambda_{max}(\lvert b\rvert\Gamma^{-1}))$.
+    r"""$\beta$ of (5.48).
 
+    $\beta = \min(\eta\lambda_{min}(P), \lambda_{min}(H))/\max(\lambda_{max}(P), \lambda_{max}(\lvert b\rvert\Gamma^{-1}))$,
     $H = 2\lvert b\rvert\,ZZ^T$ (5.47), with `gram` $= ZZ^T$ (however it was obtained: a run's stack, or a model of it).
     """
     lam_P = jnp.linalg.eigvalsh(jnp.atleast_2d(clf_P))
@@ -180,8 +182,6 @@ def filtered_regressor_gram(ts, states, regressor, filter_constant):
     Returns:
         `(gram, Y_f)` with `Y_f` of shape `(T, p)`.
     """
-    import jax
-
     ts = jnp.asarray(ts)
     states = jnp.atleast_2d(jnp.asarray(states))
     decay = jnp.exp(-filter_constant * (ts[1] - ts[0]))

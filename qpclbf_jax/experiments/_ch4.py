@@ -16,6 +16,7 @@ import numpy as np
 
 from .._compile import jit
 from ..certificates import rapid_exponential_clf
+from ..certificates._convergence_bounds import backstepping_cascade
 from ..controllers._backstepping import BacksteppingTVRQP, StrictFeedbackModel, random_networks, to_z
 from ..controllers._qp_clbf_fl import QPCLBFFL
 from ..estimators import KinematicKalmanFilter
@@ -23,7 +24,7 @@ from ..plants._flexible_joint import FlexibleJoint
 from ..sim import simulate
 from ..sim._signals import AbstractDisturbance
 from ._build import build_controller, build_disturbance, build_plant, build_reference, simulate_kwargs
-from ._claims import _claim, register_claims
+from ._claims import _claim, enters_and_stays, register_claims
 from ._registry import ControllerType, Field, PlantType, fail, register_controller, register_plant, register_runner
 
 SAFE_BOUND = 2 * np.pi / 5
@@ -281,8 +282,6 @@ def theorem6_bounds(controller: BacksteppingTVRQP, traj, lumps, state_part, kapp
     whole lump, with its disturbance part: what the network cannot represent); $\lambda_{min}(H_s)$ is the final stack's.
     Without networks $P = 0$ and $\bar\varepsilon + \bar d$ is the largest $|$lump$|$.
     """
-    from ..certificates._convergence_bounds import backstepping_cascade
-
     ds = traj.discrete_states
     ts = np.asarray(traj.ts)
     errors, gains = np.asarray(ds.errors), np.asarray(ds.theta.robust_gains)
@@ -335,8 +334,6 @@ def theorem6_verdicts(t, abs_errors, cascade) -> dict:
     The verdicts need the whole series (enter and stay), so they are decided where the series is and kept as numbers.
     `abs_errors` is `(2n, T)`; `cascade` is `backstepping_cascade`'s output.
     """
-    from ._claims import enters_and_stays
-
     t = np.asarray(t, float)
     abs_errors = np.asarray(abs_errors, float)
     envelope, bounds = [], []

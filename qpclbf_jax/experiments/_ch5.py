@@ -15,6 +15,7 @@ import numpy as np
 
 from .._compile import jit
 from ..certificates import quadratic_clf
+from ..certificates._convergence_bounds import fcl_rate, filtered_regressor_gram
 from ..controllers._cl_qp_clbf_ch5 import SmootherCLQPCLBF
 from ..controllers._fcl_qp_clbf import (
     FCLQPCLBF,
@@ -182,8 +183,6 @@ def reference_rate(plant, controller, ts) -> dict:
     over the run's horizon, and $ZZ^T \approx m\cdot\mathrm{mean}_t(Y_fY_f^T)$ with $m$ the stack's capacity (m points spread
     over the horizon; [P]: the thesis gives no value for $ZZ^T$).
     """
-    from ..certificates._convergence_bounds import fcl_rate, filtered_regressor_gram
-
     law = getattr(controller, "law", None)
     if not hasattr(law, "filter_constant"):
         return {}
@@ -196,8 +195,9 @@ def reference_rate(plant, controller, ts) -> dict:
     beta = fcl_rate(controller.clf.rate, controller.clf.P, abs_b, law.gamma, model_gram)
     return {"beta_theorem7_reference": float(beta),
             "reference_gram_eigenvalues": np.linalg.eigvalsh(np.asarray(model_gram)).tolist(),
-            "beta_theorem7_reference_terms": {"eta_lambda_min_P": float(controller.clf.rate * np.linalg.eigvalsh(np.atleast_2d(np.asarray(controller.clf.P)))[0]),
-                                              "lambda_min_H": float(2 * abs_b * np.linalg.eigvalsh(np.asarray(model_gram))[0])}}
+            "beta_theorem7_reference_terms": {
+                "eta_lambda_min_P": float(controller.clf.rate * np.linalg.eigvalsh(np.atleast_2d(np.asarray(controller.clf.P)))[0]),
+                "lambda_min_H": float(2 * abs_b * np.linalg.eigvalsh(np.asarray(model_gram))[0])}}
 
 
 def analyse_case(plant, controller, traj):
