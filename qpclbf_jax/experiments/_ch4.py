@@ -310,7 +310,7 @@ def theorem6_bounds(controller: BacksteppingTVRQP, traj, lumps, state_part, kapp
                                        weight_errors=weight_errors[finite], ideal_weight_norms=np.linalg.norm(ideal, axis=-1),
                                        **common)
         out.update(ideal_weight_norm=np.linalg.norm(ideal, axis=-1).tolist(), information_min=info_min.tolist(),
-                   information_max=eig[:, -1].tolist(), stack_count=np.asarray(final_stacks.count).tolist())
+                   information_max=eig[:, -1].tolist(), stack_count=np.sum(np.asarray(final_stacks.mask), axis=-1).tolist())  # per network
     else:
         lumped = [float(np.max(np.abs(lumps[finite, s]))) for s in range(lumps.shape[1])]
         cascade = backstepping_cascade(ts[finite], errors[finite], gains[finite], lumped_bounds=lumped, **common)
