@@ -145,6 +145,11 @@ def test_theorem6_claims_hold_inside_and_fail_outside_the_envelope():
     assert outside["envelope_held"] == [False, False]
     claims = _theorem6_claims("'x'", _t6(outside, cascade))
     assert claims[0]["held"] is False and claims[1]["held"] is False
+    # the envelope bounds every sample from t = 0: a first sample outside it is NOT held even if the error then enters
+    t, abs_e, cascade = _synthetic(lambda t: np.ones_like(t))
+    abs_e[:, 0] = 2.0 * np.asarray(cascade["envelope"])[:, 0]
+    late_entry = theorem6_verdicts(t, abs_e, cascade)
+    assert late_entry["envelope_held"] == [False, False]
     # a non-finite trajectory is outside every bound
     abs_e[1, -1] = np.nan
     assert theorem6_verdicts(t, abs_e, cascade)["envelope_held"][1] is False

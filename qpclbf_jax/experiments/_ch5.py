@@ -439,6 +439,13 @@ def _case_claims(thesis_time, barriers: bool, exact_params: bool):
                                   f"largest increase while W > 1e-6 W0: {r['max_W_increase_above_floor']:.3g}; overall {r['max_W_increase']:.3g} "
                                   f"(W0 = {r['W0']:.3g}, W(T) = {r['W_final']:.3g}); max analytic W_dot at samples {r['max_W_dot']:.3g}"))
                 out.append(_beta_claim(label, r))
+                # Kept, labelled: with the run's own final stack the beta is only a consistency check (near 0, so vacuous,
+                # where the stack is still nearly rank-deficient, as in quick runs; 0.39 / 0.27 at full size in Cases 1 / 3).
+                out.append(_claim(f"'{label}': consistency (beta from the run's OWN final stack, not independent): log W rate > 0 "
+                                  f"and >= beta of (5.48) with that stack",
+                                  r["log_W_rate"] > 0 and r["log_W_rate"] >= r["beta_theorem7_final_stack"],
+                                  f"fitted rate {r['log_W_rate']:.3g} 1/s after full rank at {r['time_full_rank']:.3g} s; "
+                                  f"beta (final stack) = {r['beta_theorem7_final_stack']:.3g}"))
             else:
                 mh = min(r["min_h"]) if r["min_h"] else float("nan")
                 v = scenario.variants[0]
