@@ -185,12 +185,13 @@ def test_fcl_rate_hand_value():
 
 
 def test_filtered_regressor_matches_the_analytic_filters_on_a_ramp():
-    # X = v = t (n = 1), basis phi(X) = [X]: c(v - psi) = 1 - e^{-ct}, phi_f = t - (1 - e^{-ct})/c (spec §5.1).
+    # X = v = 1 + t (n = 1), basis phi(X) = [X], psi(0) = X(0) = 1: c(v - psi) = 1 - e^{-ct} and
+    # phi_f = (1 - e^{-ct}) + t - (1 - e^{-ct})/c (spec §5.1).
     c, dt = 2.0, 1e-4
     ts = np.arange(0.0, 3.0 + dt / 2, dt)
-    gram, Y_f = filtered_regressor_gram(ts, ts[:, None], lambda X: X, c)
+    gram, Y_f = filtered_regressor_gram(ts, 1.0 + ts[:, None], lambda X: X, c)
     first = 1.0 - np.exp(-c * ts)
-    second = -(ts - (1.0 - np.exp(-c * ts)) / c)
+    second = -((1.0 - np.exp(-c * ts)) + ts - (1.0 - np.exp(-c * ts)) / c)
     assert np.asarray(Y_f)[:, 0] == pytest.approx(first, abs=5 * c * dt)
     assert np.asarray(Y_f)[:, 1] == pytest.approx(second, abs=5 * c * dt)
     # beta from this Gram equals beta from the analytic Gram (a known case, computed without the filter code)
