@@ -34,5 +34,6 @@ from ._qp_controller import (
 )
 from ._qp_irclf import QPIRCLF as QPIRCLF, ActiveSpaceState as ActiveSpaceState, error_state_clf as error_state_clf
 from ._qp_rclf import QPRCLF as QPRCLF, AdaptiveQPRCLF as AdaptiveQPRCLF
+from ._robust_gain_layer import RobustGainAdaptation as RobustGainAdaptation, RobustGainState as RobustGainState
 from ._siso_clf_baselines import QPCLBF as QPCLBF, QPCLF as QPCLF
 from ._smoother_cl_qp_clbf import CLDiscreteState as CLDiscreteState, SmootherCLQPCLBF as SmootherCLQPCLBF

@@ -83,12 +83,12 @@ class ARCLFLayer(AbstractLayer):
         r"""$\theta = \hat\theta$."""
         return model.with_theta(continuous)
 
-    def before_solve(self, t, x, continuous, discrete, model):
+    def before_solve(self, t, x, continuous, discrete, model, controller):
         """`QPARCLF._record`: commit the point whose acceleration became known."""
         discrete, stack, smoothing = self.inner._record(discrete, t, x)
         return discrete, (stack, smoothing)
 
-    def after_solve(self, t, x, u, continuous, discrete, scratch, model):
+    def after_solve(self, t, x, u, continuous, discrete, scratch, model, controller):
         """The pending sample (and the smoother's fixed point): `QPARCLF._keep_sample`."""
         stack, smoothing = scratch
         return self.inner._keep_sample(discrete, stack, smoothing, t, x, self.inner.model.regressor(x), u[0])
@@ -132,7 +132,7 @@ class FCLLayer(AbstractLayer):
         a, b = estimates_from_theta(continuous.theta_hat)
         return model.with_theta(jnp.concatenate([a, b[None]]))
 
-    def after_solve(self, t, x, u, continuous, discrete, scratch, model):
+    def after_solve(self, t, x, u, continuous, discrete, scratch, model, controller):
         """The recording policy (5.37) on $(Y_f, z)$ at the sample, as `FCLQPCLBF.sample` applies it."""
         inner = self.inner
         Y_f = inner.law.filtered_regressor(x, continuous.filters)

@@ -18,7 +18,8 @@ solver (`ActiveSetQP`, whose documented elastic relaxation and `QPStatus` apply)
 
 Layers (`AbstractLayer`) compose: each keeps its own continuous state (integrated by `simulate`
 with the plant) and discrete state (updated at the samples), may replace the model the rows see
-(`adapt_model`: certainty equivalence with $\hat\theta$), and sees the control that was applied.
+(`adapt_model`: certainty equivalence with $\hat\theta$) or the controller's gains (`adapt_controller`:
+an adapted robust gain, `RobustGainAdaptation`), and sees the control that was applied.
 """
 
 import abc
@@ -32,12 +33,13 @@ from jaxtyping import Array, Float, PyTree
 from .._interfaces import AbstractController, Diagnostics
 from .._misc import as_float
 from ..certificates._barriers import AbstractLyapunov, Barrier
-from ..laws import HistoryStack
+from ..laws import HistoryStack, PredictionErrorGate
 from ..plants._control_affine import ControlAffinePlant
 from ..qp import ActiveSetQP, QPStatus, intersect_intervals, solve_qp, solve_scalar_slack_qp
 from ..certificates import pwmnc
 
 _RELAX_TOL = 1e-10
+_GATE_NORM_GUARD = 1e-9  # the history stack's own guard on ||F|| (laws._history_stack)
 
 
 # ---------------------------------------------------------------------- nominal controllers
@@ -113,8 +115,13 @@ class ChainInputWeight(eqx.Module):
 class AbstractLayer(eqx.Module):
     """A composable piece of the controller with its own states (an estimator, an adapted gain, ...).
 
-    Every method has a do-nothing default, so a layer overrides only what it contributes.
+    Every method has a do-nothing default, so a layer overrides only what it contributes. `model` is the
+    model after every layer's `adapt_model`; `controller` the controller after every layer's `adapt_controller`
+    (before `before_solve`: with the discrete states of the previous sample; after it: with this sample's).
     """
+
+    def check_against(self, controller: "QPController") -> None:
+        """Raise `ValueError` if the layer does not fit the controller (called by `QPController`'s checks)."""
 
     def init(self, t0, x0, model) -> tuple[PyTree, PyTree]:
         """Initial `(continuous, discrete)` states."""
@@ -124,15 +131,15 @@ class AbstractLayer(eqx.Module):
         """The model the certificates and the nominal controller see (default: unchanged)."""
         return model
 
-    def adapt_controller(self, controller: "QPController", continuous) -> "QPController":
+    def adapt_controller(self, controller: "QPController", continuous, discrete) -> "QPController":
         """The controller with adapted gains (default: unchanged), e.g. an adapted robust gain."""
         return controller
 
-    def before_solve(self, t, x, continuous, discrete, model) -> tuple[PyTree, PyTree]:
+    def before_solve(self, t, x, continuous, discrete, model, controller: "QPController") -> tuple[PyTree, PyTree]:
         """Discrete update before the QP (commit data whose target became known). Returns `(discrete, scratch)`."""
         return discrete, None
 
-    def after_solve(self, t, x, u, continuous, discrete, scratch, model) -> PyTree:
+    def after_solve(self, t, x, u, continuous, discrete, scratch, model, controller: "QPController") -> PyTree:
         """Discrete update once the control of this sample is known."""
         return discrete
 
@@ -149,10 +156,14 @@ class _Pending(eqx.Module):
 
 
 class CLDifferenceState(eqx.Module):
-    """Discrete state of `ConcurrentLearning`: the history stack and the previous sample."""
+    """Discrete state of `ConcurrentLearning`: the history stack, the previous sample and the recording gate."""
 
     stack: HistoryStack
     pending: _Pending
+    gate: PredictionErrorGate
+
+
+RECORDING_RULES = ("novelty", "prediction_error")
 
 
 class ConcurrentLearning(AbstractLayer):
@@ -169,6 +180,19 @@ class ConcurrentLearning(AbstractLayer):
     under a zero-order hold; the backward pairing is first order). The model the rows see is
     $f_0 + Y\hat\theta$, $g_0 + \sum\hat\theta_{g,i}G_i$ (certainty equivalence).
 
+    Recording rule (`recording`): `"novelty"` offers every point to the stack's novelty test and $\sigma_{min}$
+    replacement. `"prediction_error"` first passes it through Chapter 3's `laws.PredictionErrorGate`: a point
+    whose prediction error per unit of regressor, $\lVert F_i\hat\theta - y_i\rVert/\lVert F_i\rVert$, against the current
+    estimate exceeds `record_outlier_factor` times the running RMS of the earlier candidates' errors is not offered.
+    A point taken during a push carries the push in its target and is often the most novel one, so the novelty test
+    alone keeps it and the push is learned as model (a mass, a drag); the gate keeps it out. [P] The division by
+    $\lVert F_i\rVert$ (Chapter 3 tests the raw error, from a nominal estimate): a consistent point's error
+    $F_i\tilde\theta$ grows with its excitation, so from a poor $\hat\theta(0)$ the raw errors of the first, barely
+    excited candidates would set a scale that rejects the excitation the estimate needs. Here every sample is a
+    candidate, so `record_scale_rate` $\lambda$ is per sample: a rejected candidate inflates the limit by
+    $\sqrt{1 + \lambda}$, so a push of $n$ samples stays rejected while $(1+\lambda)^{n/2}$ is below its error
+    rise over $\kappa$.
+
     Attributes:
         theta0: $\hat\theta(0)$.
         eta_a: $\eta_a \ge 0$ (0: concurrent learning only, no CLF-driven term).
@@ -177,6 +201,9 @@ class ConcurrentLearning(AbstractLayer):
         capacity: Stack size (static).
         record_threshold: Novelty threshold.
         clf_index: Which CLF drives the adaptive-CLF term (static; ignored when there is none).
+        recording: `"novelty"` or `"prediction_error"` (static; see above).
+        record_outlier_factor: $\kappa > 0$ of the gate (a candidate passes with error $\le\kappa s$).
+        record_scale_rate: $\lambda \in (0, 1]$ of the gate's running scale $s^2$, per candidate.
     """
 
     theta0: Float[Array, " p"] = eqx.field(converter=as_float)
@@ -186,6 +213,20 @@ class ConcurrentLearning(AbstractLayer):
     capacity: int = eqx.field(static=True, default=8)
     record_threshold: Float[Array, ""] = eqx.field(converter=as_float, default=0.05)
     clf_index: int = eqx.field(static=True, default=0)
+    recording: str = eqx.field(static=True, default="novelty")
+    record_outlier_factor: Float[Array, ""] = eqx.field(converter=as_float, default=4.0)
+    record_scale_rate: Float[Array, ""] = eqx.field(converter=as_float, default=0.05)
+
+    def __check_init__(self):
+        if self.recording not in RECORDING_RULES:
+            raise ValueError(f"ConcurrentLearning.recording must be one of {RECORDING_RULES}, got {self.recording!r}.")
+        try:
+            if not float(self.record_outlier_factor) > 0:
+                raise ValueError(f"ConcurrentLearning.record_outlier_factor must be > 0, got {float(self.record_outlier_factor)}.")
+            if not 0 < float(self.record_scale_rate) <= 1:
+                raise ValueError(f"ConcurrentLearning.record_scale_rate must be in (0, 1], got {float(self.record_scale_rate)}.")
+        except TypeError:  # traced (vmap/grad over the gate's settings): checked where concrete
+            pass
 
     def _rows(self, n):
         return jnp.asarray(tuple(range(n)) if self.rows is None else self.rows)
@@ -196,26 +237,37 @@ class ConcurrentLearning(AbstractLayer):
         q = n if self.rows is None else len(self.rows)
         stack = HistoryStack.empty(self.capacity, (q, p), x0.dtype)
         pending = _Pending(jnp.zeros_like(x0), jnp.zeros((m,), x0.dtype), jnp.zeros((), x0.dtype), jnp.asarray(False))
-        return self.theta0.astype(x0.dtype), CLDifferenceState(stack, pending)
+        return self.theta0.astype(x0.dtype), CLDifferenceState(stack, pending, PredictionErrorGate.empty(x0.dtype))
 
     def adapt_model(self, model, continuous):
         """Certainty equivalence: the model with $\\theta = \\hat\\theta$."""
         return model.with_theta(continuous)
 
-    def before_solve(self, t, x, continuous, discrete, model):
-        """Commit the point of the previous interval, now that its derivative is known."""
+    def before_solve(self, t, x, continuous, discrete, model, controller):
+        """Commit the point of the previous interval, now that its derivative is known (through the gate if on)."""
         p = discrete.pending
         dt = jnp.where(p.valid, t - p.t, 1.0)
         mid = 0.5 * (p.x + x)
         rows = self._rows(x.shape[0])
         F = model.uncertainty_regressor(mid, p.u)[rows]
         target = ((x - p.x) / dt - model.nominal_drift(mid) - model.nominal_input_matrix(mid) @ p.u)[rows]
-        stack, _ = discrete.stack.record(F, target, self.record_threshold, p.valid)
-        return CLDifferenceState(stack, p), None
+        offer, gate = p.valid, discrete.gate
+        if self.recording == "prediction_error":
+            # The residual against the estimate held now (the one the QP of this sample uses), per unit of regressor:
+            # a consistent point's error F(theta_hat - theta) grows with ||F||, so the raw error of the first, barely
+            # excited candidates would set a scale that rejects the excitation the estimate needs. A point without
+            # information (||F|| ~ 0) is no candidate (the stack rejects it anyway).
+            norm = jnp.linalg.norm(jax.lax.stop_gradient(F))
+            informative = p.valid & (norm > _GATE_NORM_GUARD)
+            residual = (F @ continuous - target) / jnp.maximum(norm, _GATE_NORM_GUARD)
+            gate, consistent = gate.test(residual, self.record_outlier_factor, self.record_scale_rate, informative)
+            offer = offer & consistent
+        stack, _ = discrete.stack.record(F, target, self.record_threshold, offer)
+        return CLDifferenceState(stack, p, gate), None
 
-    def after_solve(self, t, x, u, continuous, discrete, scratch, model):
+    def after_solve(self, t, x, u, continuous, discrete, scratch, model, controller):
         """Remember this sample for the next difference."""
-        return CLDifferenceState(discrete.stack, _Pending(x, u.astype(x.dtype), t, jnp.asarray(True)))
+        return CLDifferenceState(discrete.stack, _Pending(x, u.astype(x.dtype), t, jnp.asarray(True)), discrete.gate)
 
     def rate(self, t, x, u, continuous, discrete, model, controller):
         """Adaptive-CLF term plus the concurrent-learning term, with the stack held."""
@@ -297,6 +349,10 @@ class QPController(AbstractController):
             shape = eqx.filter_eval_shape(self.nominal, jnp.zeros(()), jnp.zeros((n,)), self.model).shape
             if shape != (m,):
                 raise ValueError(f"QPController.nominal must return shape ({m},), got {shape}.")
+        for i, layer in enumerate(self.layers):
+            if not isinstance(layer, AbstractLayer):
+                raise ValueError(f"QPController.layers[{i}] must be an AbstractLayer, got {type(layer).__name__}.")
+            layer.check_against(self)
 
     # -------------------------------------------------------------- pieces
     def _weight(self, model, x):
@@ -317,12 +373,12 @@ class QPController(AbstractController):
             u_min = jnp.broadcast_to(jnp.asarray(self.u_min, dtype), (m,))
         return u_min, u_max
 
-    def adapted(self, continuous) -> tuple["QPController", ControlAffinePlant]:
+    def adapted(self, continuous, discrete) -> tuple["QPController", ControlAffinePlant]:
         """The controller and model after every layer's adaptation (in order)."""
         controller, model = self, self.model
-        for layer, cont in zip(self.layers, continuous, strict=True):
+        for layer, cont, disc in zip(self.layers, continuous, discrete, strict=True):
             model = layer.adapt_model(model, cont)
-            controller = layer.adapt_controller(controller, cont)
+            controller = layer.adapt_controller(controller, cont, disc)
         return controller, model
 
     def rows(self, model, t, x):
@@ -422,15 +478,17 @@ class QPController(AbstractController):
         return tuple(s[0] for s in states), tuple(s[1] for s in states)
 
     def sample(self, t, x, continuous, discrete):
-        """Layers' pre-updates, the QP with the adapted model, then the layers' post-updates."""
-        controller, model = self.adapted(continuous)
-        pre = [layer.before_solve(t, x, cont, disc, model)
+        """Layers' pre-updates, the QP with the adapted model and gains, then the layers' post-updates."""
+        controller, model = self.adapted(continuous, discrete)
+        pre = [layer.before_solve(t, x, cont, disc, model, controller)
                for layer, cont, disc in zip(self.layers, continuous, discrete, strict=True)]
         discrete = tuple(p[0] for p in pre)
+        # Gains held in discrete states (a sampled robust gain) are committed by `before_solve`: re-adapt.
+        controller, model = self.adapted(continuous, discrete)
         u_ref = (jnp.zeros((model.input_dim,), x.dtype) if controller.nominal is None
                  else controller.nominal(t, x, model).astype(x.dtype))
         u, slack, status, V, h = controller.solve(model, t, x, u_ref)
-        discrete = tuple(layer.after_solve(t, x, u, cont, disc, p[1], model)
+        discrete = tuple(layer.after_solve(t, x, u, cont, disc, p[1], model, controller)
                          for layer, cont, disc, p in zip(self.layers, continuous, discrete, pre, strict=True))
         if controller.clfs:
             e, e_dot = controller.clfs[0].tracking_errors(t, x)
@@ -449,7 +507,7 @@ class QPController(AbstractController):
 
     def rate(self, t, x, u, continuous, discrete):
         """Each layer's rate with the model it adapted (the samples' discrete states held)."""
-        controller, model = self.adapted(continuous)
+        controller, model = self.adapted(continuous, discrete)
         return tuple(layer.rate(t, x, u, cont, disc, model, controller)
                      for layer, cont, disc in zip(self.layers, continuous, discrete, strict=True))
 
