@@ -227,7 +227,95 @@ def _e2_1(scenario, output):
         eps = np.asarray(traj.final_controller_state[1].stack.residuals(traj.final_controller_state[0]))[:, 0]
         claims.append(_claim(f"'{label}': every ε̂_ei converges (max |ε̂_ei(T)| < 1e-2)", np.max(np.abs(eps)) < 1e-2,
                              f"max |ε̂_ei(T)| = {np.max(np.abs(eps)):.2e}"))
+        claims.append(_theorem1_from_run(scenario, label, traj))
     return claims
+
+
+def _variant(scenario, label):
+    return next(v for v in scenario.variants if v["label"] == label)
+
+
+def stack_information(stack):
+    r"""$H(t) = \sum_i \Phi_i^T\Phi_i$ of a saved stack trajectory (regressors `(T, m, q, r)`), in NumPy: no compile."""
+    regressors = np.asarray(stack.regressors) * np.asarray(stack.mask)[..., None, None]
+    return np.einsum("tmqr,tmqs->trs", regressors, regressors)
+
+
+def _error_state(traj):
+    """ξ = [e, ė] at the saved samples, shape (T, 2 n_outputs)."""
+    return np.concatenate([np.asarray(traj.diagnostics.tracking_error), np.asarray(traj.diagnostics.tracking_error_rate)], axis=1)
+
+
+def _theorem1_from_run(scenario, label, traj):
+    """Theorem 1 (2.51) on one QP-ARCLF run: the constants read off the run, then `arclf_theorem_claim`."""
+    from ..certificates import rapid_exponential_clf
+
+    v = _variant(scenario, label)
+    clf = rapid_exponential_clf(np.asarray(v["Q"], float), v["gamma"])
+    lam = np.linalg.eigvalsh(stack_information(traj.discrete_states.stack))
+    rank = np.sum(lam > 1e-8 * np.maximum(lam[:, -1:], 1e-300), axis=1)  # HistoryStack.rank's tolerance
+    theta_star = np.asarray(scenario.plant["theta"], float)
+    us = np.asarray(traj.us)[:, 0]
+    # ε̄_b = max|Δb u*| (b − b0 is constant here); ε̄_u = 0: the QP's bound rows keep |u*| <= u_max and the
+    # pendulum does not saturate on its own, so the applied u is u* (spec Ch.2 §4.1).
+    eps_b = abs(scenario.plant.get("b", 1.0) - v["b0"]) * float(np.max(np.abs(us)))
+    return arclf_theorem_claim(label, np.asarray(traj.ts), _error_state(traj), np.asarray(traj.controller_states) - theta_star,
+                               lam[:, 0], rank >= theta_star.size, eta_a=v["eta_a"], eta_b=v["eta_b"], P_gamma=np.asarray(clf.P_gamma),
+                               alpha3=float(clf.alpha3), gamma=v["gamma"], robust_gain=v["robust_gain"], eps_b=eps_b, eps_u=0.0,
+                               exact_targets=False)
+
+
+def arclf_theorem_claim(label, ts, xi, theta_tilde, lam_min_H, full_rank, *, eta_a, eta_b, P_gamma, alpha3, gamma,
+                        robust_gain, eps_b, eps_u, exact_targets):
+    r"""Theorem 1 ((2.43), (2.51)) evaluated on a run: `(ts, xi (T, 2), theta_tilde (T, r), lam_min_H (T,), full_rank (T,))`.
+
+    From the first sample with rank(Z) = r on (the theorem's hypothesis), with $K_r \ge \bar\varepsilon_b + \bar\varepsilon_u$
+    (the exponential case) $V(t) \le V(t_r)\exp(-\int_{t_r}^t c)$, $c$ of `arclf_decay_rate` with the stack's
+    $\lambda_{\min}(H(t))$, hence $\lVert(\xi,\tilde\theta)\rVert \le r(t) = \sqrt{2V_{env}(t)/\min(1/\eta, \lambda_{\min}(P_\gamma))}$;
+    otherwise the balls of `arclf_ultimate_radii` (entered eventually). $\eta = \eta_b$ (the CL gain, which multiplies
+    $H$); $\eta_a \ne \eta_b$ breaks the proof's cancellation and is reported.
+    """
+    from ..certificates._ultimate_bounds import arclf_decay_rate, arclf_ultimate_radii
+
+    ts, xi, theta_tilde = np.asarray(ts, float), np.asarray(xi, float), np.asarray(theta_tilde, float)
+    lam_min_H, full_rank = np.asarray(lam_min_H, float), np.asarray(full_rank, bool)
+    eta = float(eta_b)
+    lam_P = np.linalg.eigvalsh(np.asarray(P_gamma, float))
+    hyp = [f"η_a = η_b: {'yes' if eta_a == eta_b else f'NO (η_a = {eta_a:g}, η_b = {eta_b:g})'}",
+           "targets exact: " + ("yes" if exact_targets else "NO (difference/smoother targets, O(Δt) off; the proof takes ε̂_ei = Φ_iᵀθ̃)"),
+           "sampled data with a zero-order hold and the QP's soft slack (l) in place of the PWMNC (2.39)"]
+    if not np.any(full_rank):
+        return _claim(f"'{label}': Theorem 1 (2.51): (ξ, θ̃) bounded as the theorem gives once rank(Z) = r", None,
+                      "rank(Z) = r never reached: the theorem's hypothesis is not met in this run")
+    i_r = int(np.argmax(full_rank))
+    t_r = float(ts[i_r])
+    excess = eps_b + eps_u - robust_gain
+    norm = np.sqrt(np.sum(xi**2, axis=1) + np.sum(theta_tilde**2, axis=1))
+    consts = f"ε̄_b = {eps_b:.3g}, ε̄_u = {eps_u:.3g} (from the run), K_r = {robust_gain:g}"
+    if excess <= 0:
+        V = 0.5 * np.sum(theta_tilde**2, axis=1) / eta + 0.5 * np.einsum("ti,ij,tj->t", xi, P_gamma, xi)
+        c = np.asarray(arclf_decay_rate(lam_min_H, eta, alpha3, gamma, lam_P[0], lam_P[-1]))
+        tail = slice(i_r, None)
+        integral = np.concatenate([[0.0], np.cumsum(0.5 * (c[tail][1:] + c[tail][:-1]) * np.diff(ts[tail]))])
+        V_env = np.full_like(V, np.inf)
+        V_env[tail] = V[i_r] * np.exp(-integral)
+        radius = np.sqrt(2.0 * V_env / min(1.0 / eta, lam_P[0]))
+        # The verdict is on V itself, the sharp form of (2.51); the ball r(t) on ‖(ξ, θ̃)‖ is what it implies.
+        held, detail = enters_and_stays(ts, V, V_env, t_enter=t_r)
+        ratio = float(np.max(V[i_r + 1:] / V_env[i_r + 1:])) if ts.size > i_r + 1 else float("nan")
+        return _claim(f"'{label}': Theorem 1 (2.51), exponential case K_r >= ε̄_b + ε̄_u: V(t) <= V(t_r) exp(−∫c) for "
+                      f"t >= t_r = {t_r:.3g} s (rank(Z) = r), so ‖(ξ, θ̃)‖ <= r(t) = sqrt(2 V_env / min(1/η, λmin(P_γ)))", held,
+                      f"V − V_env: {detail}; max V/V_env after t_r = {ratio:.3g}; V(t_r) = {V[i_r]:.3g}, V(T) = {V[-1]:.3g}, V_env(T) = {V_env[-1]:.3g}; "
+                      f"c = min(2η λmin(H), (α3/γ) λmin(P_γ)/λmax(P_γ)) = {c[i_r]:.3g} at t_r, {c[-1]:.3g} at the end "
+                      f"(λmin(H) {lam_min_H[i_r]:.3g} → {lam_min_H[-1]:.3g}); r(T) = {radius[-1]:.3g} vs ‖(ξ, θ̃)(T)‖ = {norm[-1]:.3g} "
+                      f"(inside: {bool(np.all(norm[tail] <= radius[tail]))}); {consts}; hypotheses: " + "; ".join(hyp))
+    norm_PG = float(np.linalg.norm(np.asarray(P_gamma) @ np.array([0.0, 1.0])))
+    b_xi, b_theta = (float(x) for x in arclf_ultimate_radii(float(np.min(lam_min_H[full_rank])), alpha3, gamma, lam_P[0],
+                                                             norm_PG, excess))
+    held, detail = enters_and_stays(ts[i_r:], np.linalg.norm(xi, axis=1)[i_r:], b_xi)
+    return _claim(f"'{label}': Theorem 1 (2.51), UUB case K_r < ε̄_b + ε̄_u: ‖ξ‖ enters and stays in B_ξ = {b_xi:.3g} "
+                  f"(‖θ̃‖ ball {b_theta:.3g}) after rank(Z) = r", held,
+                  f"{detail}; ‖θ̃(T)‖ = {np.linalg.norm(theta_tilde[-1]):.3g}; {consts}; hypotheses: " + "; ".join(hyp))
 
 
 @register_claims("e2.2-arclf-surface")
@@ -331,6 +419,78 @@ def _e2_3(scenario, output):
         settled = np.sqrt(np.mean(v[window] ** 2)) if have else float("nan")
         claims.append(_claim(f"'{label}': v_opt is minimised once the dynamics are identified (RMS over 20–30 s < 10 % of the first 5 s)",
                              settled < 0.1 * first if have else None, f"RMS v_opt {first:.3g} (0–5 s) vs {settled:.3g} (20–30 s)"))
+        claims += _theorem2_from_run(scenario, label, traj, rank >= 4)
+    return claims
+
+
+def _theorem2_from_run(scenario, label, traj, full_rank):
+    r"""Theorem 2 ((2.80)–(2.82)) on one QP-ARCLBF run.
+
+    The ideal weights $W^*$ are not known for the NN; the final weights $\hat W(T)$ stand in for them (a proxy,
+    said in the claim). The bounds of (2.78) are the run's maxima over $t \ge t_4$ (rank $\mathcal H = 4$):
+    $Q_1$ along the trajectory, $Q_2$, $\bar\varepsilon_e$, $\bar\varepsilon_s$ over the stored points; $\bar D$ the largest
+    push inside the horizon ($\Delta u = 0$: the QP keeps $|u^*| \le u_{max}$ and the plant does not saturate).
+    """
+    from ..certificates import rapid_exponential_clf
+    from ..certificates._ultimate_bounds import arclbf_c1, arclbf_c2, arclbf_xi_radius
+
+    v = _variant(scenario, label)
+    ts = np.asarray(traj.ts)
+    full_rank = np.asarray(full_rank, bool)
+    title = f"'{label}': Theorem 2 (2.81): ‖ξ‖ enters and stays in B_ξ(‖W̃(t)‖) after rank(H) = 4"
+    if not np.any(full_rank):
+        return [_claim(title, None, "rank(H) = 4 never reached: the theorem's hypothesis is not met in this run")]
+    window = ts >= ts[np.argmax(full_rank)]
+    clf = rapid_exponential_clf(np.asarray(v["Q"], float), v["gamma"])
+    P_gamma = np.asarray(clf.P_gamma)
+    W1, W2 = (np.asarray(w) for w in traj.controller_states)
+    W1s, W2s = W1[-1], W2[-1]  # W* proxy
+    dW1, dW2 = W1 - W1s, W2 - W2s
+    w_err = np.sqrt(np.sum(dW1**2, axis=(1, 2)) + np.sum(dW2**2, axis=1))
+    w_bound = float(np.sqrt(np.sum(W1s**2) + np.sum(W2s**2)))
+    slope, b_in, b_h = v["slope"], v["bias_input"], v["bias_hidden"]
+
+    def taylor_term(z, w1, dw2):
+        """|W̃2ᵀ σ̇(Ŵ1ᵀz) W1*ᵀz| of (2.78), z (..., 4), weights broadcast over the leading axes."""
+        s = 1.0 / (1.0 + np.exp(-slope * np.einsum("...i,...ih->...h", z, w1)))
+        return np.abs(np.sum(dw2[..., 1:] * slope * s * (1 - s) * (z @ W1s), axis=-1))
+
+    def network(z, w1, w2):
+        s = 1.0 / (1.0 + np.exp(-slope * np.einsum("...i,...ih->...h", z, w1)))
+        return w2[..., 0] * b_h + np.sum(w2[..., 1:] * s, axis=-1)
+
+    xs, us = np.asarray(traj.xs), np.asarray(traj.us)[:, 0]
+    z = np.stack([np.full_like(us, b_in), xs[:, 0], xs[:, 1], us], axis=1)
+    q1 = float(np.max(taylor_term(z, W1, dW2)[window]))
+    stack = traj.discrete_states.stack
+    zs, targets, mask = np.asarray(stack.regressors)[:, :, 0, :], np.asarray(stack.targets)[:, :, 0], np.asarray(stack.mask)
+    mask = mask & window[:, None]
+    q2 = float(np.max(taylor_term(zs, W1[:, None], dW2[:, None])[mask]))
+    eps_e = float(np.max(np.abs(network(zs, W1[:, None], W2[:, None]) - targets)[mask]))
+    eps_s = float(np.max(np.abs(network(zs, W1s, W2s) - targets)[mask]))
+    pushes = [abs(float(np.max(np.abs(d["magnitude"])))) for d in scenario.disturbances
+              if d["type"] == "push" and d["start"] < ts[-1]]
+    d_bar = max(pushes, default=0.0)
+    alpha5 = v["robust_gain"] - q1 - d_bar
+    m = int(v["capacity"])
+    c2 = float(arclbf_c2(np.full(m, eps_e), q2, np.full(m, eps_s)))
+    norm_PB = float(np.linalg.norm(P_gamma @ np.array([0.0, 1.0])))
+    lam_P = float(np.linalg.eigvalsh(P_gamma)[0])
+    c1 = np.asarray(arclbf_c1(v["eta_e"], w_bound, w_err, alpha5, norm_PB))
+    radius = np.asarray(arclbf_xi_radius(float(clf.alpha3), v["gamma"], lam_P, c1, c2))
+    xi_norm = np.linalg.norm(_error_state(traj), axis=1)
+    held, detail = enters_and_stays(ts[window], xi_norm[window], radius[window])
+    etas = (v["eta_a1"], v["eta_b1"], v["eta_a2"], v["eta_b2"])
+    hyp = [f"η_a1 = η_b1 and η_a2 = η_b2: {'yes' if etas[0] == etas[1] and etas[2] == etas[3] else 'NO (η_a1, η_b1, η_a2, η_b2 = ' + ', '.join(f'{e:g}' for e in etas) + '; spec §9 item 18)'}",
+           f"K_r = α5 + Q1 + D̄ with α5 > 0: {'yes' if alpha5 > 0 else 'NO'} (α5 = {alpha5:.3g})"]
+    claims = [_claim(title, held,
+                     f"{detail}; B_ξ over t >= t_4 {float(np.min(radius[window])):.3g}..{float(np.max(radius[window])):.3g}, "
+                     f"max ‖ξ‖ there {float(np.max(xi_norm[window])):.3g}; constants estimated from the run (the thesis gives none): "
+                     f"W* := Ŵ(T) (proxy; W̄* = {w_bound:.3g}), Q1 = {q1:.3g}, Q2 = {q2:.3g}, ε̄_e = {eps_e:.3g}, ε̄_s = {eps_s:.3g}, "
+                     f"D̄ = {d_bar:g} (largest push), m = {m}, C2 = {c2:.3g}, ‖P_γB‖ = {norm_PB:.3g}; hypotheses: " + "; ".join(hyp))]
+    claims.append(_claim(f"'{label}': Theorem 2 (2.81): ‖W̃‖ enters and stays in B_W̃", None,
+                         "W* is unknown for the NN, and with the proxy W* := Ŵ(T) ‖W̃(T)‖ = 0 by construction, so the check would "
+                         "decide nothing; note (2.81) prints the denominator ηe‖ξ‖, the larger root of (2.80) in ‖W̃‖ has 2ηe‖ξ‖"))
     return claims
 
 
