@@ -278,8 +278,25 @@ def run_table(scenario, out_dir: Path, progress):
     (out_dir / f"{scenario.name}_table.md").write_text(table + "\n")
     progress("\n" + table)
     upsilon = np.asarray(plant.augmented_parameters(model.control_map(jnp.zeros((plant.num_dof,)))))
-    return {"results": results, "timings": timings, "figures": [*figures, f"{scenario.name}_table.md"],
-            "true_upsilon": upsilon, "loop_gain": float(plant.loop_gain(jnp.zeros((plant.num_dof,)))[0, 0])}
+    output = {"results": results, "timings": timings, "figures": [*figures, f"{scenario.name}_table.md"],
+              "true_upsilon": upsilon, "loop_gain": float(plant.loop_gain(jnp.zeros((plant.num_dof,)))[0, 0])}
+    factor = scenario.experiment.get("decay_rate_check_factor", 0.0)
+    proposed = next((v for v in scenario.variants if v["type"] == "qp_irclf"), None)
+    if factor > 0 and proposed is not None:
+        # Remark 19: the proposed controller once more at factor x alpha_Q, all else equal. Only a leaf of the
+        # controller changes, so the compiled simulation is reused: the cost is one run, no compile.
+        rate = factor * proposed["decay_rate"]
+        label = f"{proposed['label']} at alpha_Q = {rate:g}"
+        progress(f"Remark 19 check: '{label}': simulating...")
+        start = time.perf_counter()
+        controller = build_controller({**proposed, "decay_rate": rate}, model, reference, scenario.simulation["dt"])
+        trajectories[label] = jax.block_until_ready(simulate(plant, controller, x0, disturbance=disturbance, measurement_noise=noise,
+                                                             **kwargs))
+        timings[label] = {"seconds_including_compile": time.perf_counter() - start}
+        output["decay_rate_check"] = {"base": proposed["label"], "check": label, "decay_rates": [proposed["decay_rate"], rate]}
+    # The saved trajectories, for the theorem checks of the claims (not written to the JSON).
+    output["trajectories"] = trajectories
+    return output
 
 
 def plot_ch3(scenario, plant, model, reference, trajectories, out_dir: Path) -> list[str]:
@@ -551,27 +568,142 @@ def _stack_claims(scenario, output, tag):
     return claims
 
 
+def irclf_bound_inputs(traj, upsilon, capacity):
+    r"""What Theorems 3–4 need from one saved QP-IRCLF run, in NumPy (no compile).
+
+    Returns a dict of time series: `ts`, `zeta_norm` ($\lVert\zeta\rVert$), `upsilon_error` ($\lVert\tilde\Upsilon\rVert$),
+    `eps_b` ($\lVert\sum_i\tilde\Psi_i^T\varepsilon_{\Psi i}\rVert = \lVert H_s\Upsilon - b_s\rVert$, since
+    $\varepsilon_{\Psi i} = \tilde\Psi_i\Upsilon - T_i$ by (3.40) and $\hat\varepsilon_{\Upsilon i} = \tilde\Psi_i\tilde\Upsilon - \varepsilon_{\Psi i}$),
+    `lam_H1` ($\lambda_{\min}(H_1)$, $H_1 = 2H_s$), `full` (stack at capacity) and `full_rank` ($H_s \succ 0$), and `slack_active`.
+    """
+    ds = traj.discrete_states
+    upsilon = np.asarray(upsilon, float)
+    regressors = np.asarray(ds.stack.regressors) * np.asarray(ds.stack.mask)[..., None, None]
+    H_s = np.einsum("tmqr,tmqs->trs", regressors, regressors)
+    b_s = np.einsum("tmqr,tmq->tr", regressors, np.asarray(ds.stack.targets))
+    lam = np.linalg.eigvalsh(H_s)
+    diag = traj.diagnostics
+    zeta = np.concatenate([np.asarray(diag.tracking_error), np.asarray(diag.tracking_error_rate)], axis=1)
+    return {"ts": np.asarray(traj.ts), "zeta_norm": np.linalg.norm(zeta, axis=1),
+            "upsilon_error": np.linalg.norm(np.asarray(ds.estimate) - upsilon, axis=1),
+            "eps_b": np.linalg.norm(np.einsum("trs,s->tr", H_s, upsilon) - b_s, axis=1), "lam_H1": 2.0 * lam[:, 0],
+            "full": np.asarray(ds.stack.mask).sum(axis=1) >= capacity,
+            "full_rank": lam[:, 0] > 1e-8 * np.maximum(lam[:, -1], 1e-300),
+            "slack_active": np.asarray(diag.slack) > 1e-12}
+
+
+def irclf_theorem3_claims(label, inputs, *, alpha_q, lam_min_P, eta1, eta2, tag, notes=()):
+    r"""Theorem 3's ultimate set (3.53)–(3.54) on a run (`inputs` of `irclf_bound_inputs`): two claims and the radii.
+
+    The constants are the run's over the window where the stack is full (else where $H_s \succ 0$, the recording
+    policy's rank condition): $\varepsilon_b = \max\lVert H_s\Upsilon - b_s\rVert$, $\lambda_{\min}(H_1) = \min$, and
+    $\bar{\dot\Upsilon} = 0$ (constant plant parameters), so $\mathcal C = 2\varepsilon_b$. The theorem gives a finite
+    entry time but no value: the check is "enters and stays" within the window. Returns `(claims, radii)`, radii
+    None when the window is empty.
+    """
+    from ..certificates._ultimate_bounds import irclf_constant, irclf_ultimate_radii
+    from ._claims import enters_and_stays
+
+    window = inputs["full"] if np.any(inputs["full"]) else inputs["full_rank"]
+    which = "stack full" if np.any(inputs["full"]) else "H_s > 0 (stack not full)"
+    titles = (f"{tag}: '{label}' Theorem 3 (3.53)–(3.54): ‖ζ‖ enters and stays in B_ζ = C/(2 sqrt(α_Q λmin(P) λmin(H1)))",
+              f"{tag}: '{label}' Theorem 3 (3.53)–(3.54): ‖Υ̃‖ enters and stays in B_Υ̃ = C/λmin(H1)")
+    if not np.any(window):
+        return [_claim(t, None, "H_s never positive definite: the theorem's rank hypothesis is not met in this run") for t in titles], None
+    ts = inputs["ts"]
+    eps_b = float(np.max(inputs["eps_b"][window]))
+    lam_H1 = float(np.min(inputs["lam_H1"][window]))
+    c = float(irclf_constant(eps_b, 0.0, 0.0))
+    b_zeta, b_ups = (float(x) for x in irclf_ultimate_radii(c, alpha_q, lam_min_P, lam_H1))
+    eta_same = np.allclose(np.asarray(eta1, float), np.asarray(eta2, float))
+    hyp = [f"η1 = η2 (= 2η): {'yes' if eta_same else f'NO (η1 = {list(eta1)}, η2 = {list(eta2)})'}",
+           f"PWMNC (QP slack inactive): RCLF slack active at {np.mean(inputs['slack_active'][window]):.1%} of the window's samples",
+           *notes]
+    constants = (f"constants from the run over t >= {float(ts[np.argmax(window)]):.3g} s ({which}): ε_b = max ‖Σ Ψ̃_iᵀ ε_Ψi‖ = {eps_b:.3g} "
+                 f"(estimated: ε_Ψi = Ψ̃_i Υ − T_i with the true Υ), dΥ/dt = 0 (constant parameters), C = 2 ε_b = {c:.3g}, "
+                 f"λmin(H1) = {lam_H1:.3g}, α_Q = {alpha_q:g}, λmin(P) = {lam_min_P:.3g}")
+    claims = []
+    for title, norm, radius in ((titles[0], inputs["zeta_norm"], b_zeta), (titles[1], inputs["upsilon_error"], b_ups)):
+        held, detail = enters_and_stays(ts[window], norm[window], radius)
+        claims.append(_claim(title, held, f"radius {radius:.3g}; {detail}; max over the window {float(np.max(norm[window])):.3g}, "
+                                          f"final {float(norm[-1]):.3g}; {constants}; hypotheses: " + "; ".join(hyp)))
+    return claims, {"B_zeta": b_zeta, "B_upsilon": b_ups, "C": c, "lam_H1": lam_H1}
+
+
+def _theorem_claims(scenario, output, tag):
+    """Theorems 3–4 for every proposed variant, and Remarks 18–19 where the run has the α_Q check."""
+    claims, radii = [], {}
+    trajectories = output.get("trajectories", {})
+    upsilon = output["true_upsilon"]
+    pushed = pushes_in_window(scenario) > 0
+    by_label = {v["label"]: v for v in scenario.variants}
+    check = output.get("decay_rate_check")
+    runs = [(v["label"], v, v["decay_rate"]) for v in scenario.variants if v["type"] == "qp_irclf"]
+    if check is not None:
+        runs.append((check["check"], by_label[check["base"]], check["decay_rates"][1]))
+    for label, v, rate in runs:
+        if label not in trajectories:
+            continue
+        inputs = irclf_bound_inputs(trajectories[label], upsilon, v["capacity"])
+        P = np.asarray(error_state_clf(jnp.asarray(v["Q"], float), rate, np.shape(v["Q"])[0] // 2).P)
+        notes = ["Assumption 5: K*_r = 2(ε̄_Ψ + Δu + d̄ + Δ_f) must exist within the projection bound; with a push inside the horizon "
+                 "d̄ is the push (not checked: ε̄_Ψ, Δ_f unknown)"] if pushed else []
+        cl, radii[label] = irclf_theorem3_claims(label, inputs, alpha_q=rate, lam_min_P=float(np.linalg.eigvalsh(P)[0]),
+                                                 eta1=v["eta1"], eta2=v["eta2"], tag=tag, notes=notes)
+        if radii[label] is not None:
+            radii[label]["late_max"] = _late_max(inputs)
+        if check is not None and label == check["check"]:
+            continue  # the α_Q check run enters the Remark 19 claims only
+        claims += cl
+        claims.append(_claim(f"{tag}: '{label}' Theorem 4: with exact accelerations and constant ΔB, (ζ, Υ̃) → 0", None,
+                             f"hypothesis not met: the accelerations are Kalman-filter / smoother estimates (ε_b up to "
+                             f"{float(np.max(inputs['eps_b'])):.3g}, 0 if exact); ΔB is constant (yes); for the record ‖ζ(T)‖ = "
+                             f"{float(inputs['zeta_norm'][-1]):.3g}, ‖Υ̃(T)‖ = {float(inputs['upsilon_error'][-1]):.3g}"))
+    if check is not None and radii.get(check["base"]) and radii.get(check["check"]):
+        a, b = radii[check["base"]], radii[check["check"]]
+        r1, r2 = check["decay_rates"]
+        claims.append(_claim(f"{tag}: Remark 19: the ultimate bound B_ζ of Theorem 3 decreases as α_Q grows ({r1:g} → {r2:g}), "
+                             "each run's own constants", b["B_zeta"] < a["B_zeta"],
+                             f"B_ζ {a['B_zeta']:.3g} → {b['B_zeta']:.3g} (C {a['C']:.3g} → {b['C']:.3g}, λmin(H1) {a['lam_H1']:.3g} → "
+                             f"{b['lam_H1']:.3g}; the formula alone scales as 1/sqrt(α_Q))"))
+        claims.append(_claim(f"{tag}: Remark 19: the tracking error's ultimate size decreases as α_Q grows ({r1:g} → {r2:g}): "
+                             "max ‖ζ‖ over the second half of the run", b["late_max"] < a["late_max"],
+                             f"{a['late_max']:.4g} → {b['late_max']:.4g}"))
+        claims.append(_claim(f"{tag}: Remark 18: the ultimate bounds scale with the acceleration-estimation error ε_Ψ and dΔB/dt", None,
+                             "no run pair differs in ε_Ψ or dΔB/dt alone (ΔB is constant in every run, so dΔB/dt = 0); "
+                             f"on this run C = 2 ε_b = {a['C']:.3g} carries ε_Ψ, and both radii are linear in C by (3.54)"))
+    return claims
+
+
+def _late_max(inputs):
+    ts = inputs["ts"]
+    return float(np.max(inputs["zeta_norm"][ts >= 0.5 * ts[-1]]))
+
+
 @register_claims("ch3-c1-foot-leg")
 def _c1(scenario, output):
     return (_best_claims(scenario, output, "Condition 1") + _fall_claims(scenario, output, "Condition 1", (False, False, True))
-            + _gain_claims(scenario, output, "Condition 1") + _stack_claims(scenario, output, "Condition 1"))
+            + _gain_claims(scenario, output, "Condition 1") + _stack_claims(scenario, output, "Condition 1")
+            + _theorem_claims(scenario, output, "Condition 1"))
 
 
 @register_claims("ch3-c2-foot-leg-push")
 def _c2(scenario, output):
     return (_best_claims(scenario, output, "Condition 2", needs_push=True)
             + _fall_claims(scenario, output, "Condition 2", (False, True, True), needs_push=True)
-            + _gain_claims(scenario, output, "Condition 2"))
+            + _gain_claims(scenario, output, "Condition 2") + _theorem_claims(scenario, output, "Condition 2"))
 
 
 @register_claims("ch3-c3-crane")
 def _c3(scenario, output):
-    return _best_claims(scenario, output, "Condition 3") + _gain_claims(scenario, output, "Condition 3")
+    return (_best_claims(scenario, output, "Condition 3") + _gain_claims(scenario, output, "Condition 3")
+            + _theorem_claims(scenario, output, "Condition 3"))
 
 
 @register_claims("ch3-c4-crane-push")
 def _c4(scenario, output):
-    return _best_claims(scenario, output, "Condition 4", needs_push=True) + _gain_claims(scenario, output, "Condition 4")
+    return (_best_claims(scenario, output, "Condition 4", needs_push=True) + _gain_claims(scenario, output, "Condition 4")
+            + _theorem_claims(scenario, output, "Condition 4"))
 
 
 @register_claims("ch3-sweep-foot-leg")

@@ -76,7 +76,9 @@ _NOISE_FIELDS = {
 EXPERIMENT_FIELDS = {
     "single": {},
     "surface": {},
-    "ch3_table": {**_NOISE_FIELDS, "fall_after": Field("number", 0.5, nonnegative=True, doc="falls count after this time (s)")},
+    "ch3_table": {**_NOISE_FIELDS, "fall_after": Field("number", 0.5, nonnegative=True, doc="falls count after this time (s)"),
+                  "decay_rate_check_factor": Field("number", 0.0, nonnegative=True,
+                                                   doc="rerun the proposed variant at this multiple of alpha_Q (Remark 19); 0 = off")},
     "ch3_sweep": {**_NOISE_FIELDS,
                   "uncertainty": Field("vector", np.linspace(0.0, 1.0, 11).tolist(), greater_than=-1.0,
                                        doc="model = plant scaled by 1/(1 + value)"),
