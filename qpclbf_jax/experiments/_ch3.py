@@ -274,12 +274,14 @@ def run_table(scenario, out_dir: Path, progress):
         trajectories[variant["label"]] = traj
         progress(f"  done in {timings[variant['label']]['seconds_including_compile']:.1f} s")
     figures = plot_ch3(scenario, plant, model, reference, trajectories, out_dir)
+    extra = quasi_static_figure(scenario, plant, out_dir) if isinstance(plant, FootLeg) else {}
+    figures += extra.pop("figures", [])
     table = format_ch3_table(scenario, results)
     (out_dir / f"{scenario.name}_table.md").write_text(table + "\n")
     progress("\n" + table)
     upsilon = np.asarray(plant.augmented_parameters(model.control_map(jnp.zeros((plant.num_dof,)))))
     return {"results": results, "timings": timings, "figures": [*figures, f"{scenario.name}_table.md"],
-            "true_upsilon": upsilon, "loop_gain": float(plant.loop_gain(jnp.zeros((plant.num_dof,)))[0, 0])}
+            "true_upsilon": upsilon, "loop_gain": float(plant.loop_gain(jnp.zeros((plant.num_dof,)))[0, 0]), **extra}
 
 
 def plot_ch3(scenario, plant, model, reference, trajectories, out_dir: Path) -> list[str]:
@@ -352,6 +354,135 @@ def plot_ch3(scenario, plant, model, reference, trajectories, out_dir: Path) -> 
         plt.close(fig)
         names.append(path.name)
     return names
+
+
+# --------------------------------------------------------------------------------------------- quasi-static equilibria
+def quasi_static_branch(plant, q_active: jnp.ndarray, q_passive_start: jnp.ndarray, iterations: int = 20):
+    r"""Quasi-static equilibria (3.64): the roots $q_u$ of $\Phi_u(q_u, q_a) = 0$ at $\dot q = 0$ along a path of $q_a$.
+
+    Newton's method on the passive rows of the plant's own $\Phi = \nabla\mathcal V - F_{nc}$ (its Jacobian by
+    `jax.jacfwd`), a fixed number of steps per point (vmappable, no `while_loop`), continued along `q_active`:
+    each point starts from the previous root, so the branch through `q_passive_start` is followed and not a
+    neighbouring one. Nothing of the foot-leg's closed form (3.64)–(3.65) is used, so it checks that form.
+
+    Args:
+        plant: An `AbstractUnderactuatedPlant`.
+        q_active: Active positions, shape `(k, n_a)`, ordered along the path (e.g. outward from 0).
+        q_passive_start: Passive positions near the first root, shape `(l,)`.
+        iterations: Newton steps per point (static).
+
+    Returns:
+        `(q_u, residual, stiffness)`: roots `(k, l)`, $\lVert\Phi_u\rVert$ at them `(k,)`, and the eigenvalues of
+        $\partial\Phi_u/\partial q_u$ `(k, l)` (all > 0: a stable equilibrium of the passive coordinates).
+    """
+    l = plant.num_passive
+
+    def phi_u(q_u, q_a):
+        q = jnp.concatenate([q_u, q_a])
+        return plant.generalized_forces(q, jnp.zeros_like(q))[:l]
+
+    def newton(q_u, q_a):
+        def step(q_u, _):
+            return q_u - jnp.linalg.solve(jax.jacfwd(phi_u)(q_u, q_a), phi_u(q_u, q_a)), None
+
+        return jax.lax.scan(step, q_u, None, length=iterations)[0]
+
+    def along(q_u, q_a):
+        root = newton(q_u, q_a)
+        return root, root
+
+    roots = jax.lax.scan(along, q_passive_start, q_active)[1]
+    residual = jax.vmap(lambda r, a: jnp.linalg.norm(phi_u(r, a)))(roots, q_active)
+    # ∂Φ_u/∂q_u is the passive block of the Hessian of V (minus ∂F_nc/∂q_u, zero at rest): symmetric.
+    stiffness = jax.vmap(lambda r, a: jnp.linalg.eigvalsh(jax.jacfwd(phi_u)(r, a)))(roots, q_active)
+    return roots, residual, stiffness
+
+
+def _foot_leg_quasi_static(plant, alpha_max, num):
+    """Both halves of the foot-leg's QSE branch, outward from alpha = 0, in one vmapped call."""
+    half = jnp.linspace(0.0, alpha_max, num)
+    paths = jnp.stack([half, -half])[:, :, None]  # (2 directions, num, n_a = 1)
+    start = jnp.zeros((plant.num_passive,), half.dtype)
+    roots, residual, stiffness = jax.vmap(lambda p: quasi_static_branch(plant, p, start))(paths)
+    q = jnp.concatenate([roots, paths], axis=-1)
+    forces = jax.vmap(jax.vmap(lambda q: plant.spring_forces(q, jnp.zeros_like(q))))(q)
+    return paths[..., 0], roots, residual, stiffness, forces
+
+
+_foot_leg_quasi_static_call = filter_jit(_foot_leg_quasi_static)
+
+
+def _first_crossing(alpha, margin):
+    """|alpha| at the first zero crossing of `margin` (> 0 inside) along one half-branch, by linear interpolation."""
+    outside = np.flatnonzero(margin < 0)
+    if outside.size == 0:
+        return float("nan")  # no crossing within the computed interval
+    i = outside[0]
+    if i == 0:
+        return 0.0
+    a0, a1, m0, m1 = alpha[i - 1], alpha[i], margin[i - 1], margin[i]
+    return float(abs(a0 + (a1 - a0) * m0 / (m0 - m1)))
+
+
+def foot_leg_stabilisation_range(plant, alpha_max: float = 0.4, num: int = 801) -> dict:
+    r"""The QSE curves of Fig. 3.2 and the stabilisation range (3.64)–(3.65), by `quasi_static_branch`.
+
+    The range is where both quasi-static spring forces push, $\min(F_{sre}, F_{sle}) \ge 0$; its ends are the
+    first sign changes along each half of the branch, linearly interpolated (grid step `alpha_max / (num - 1)`).
+
+    Returns:
+        A dict of numpy arrays sorted by $\alpha_0$ (`alpha`, `y_e`, `theta_e`, `F_sre`, `F_sle`, `residual`,
+        `stiffness_min`) and the range ends `alpha_low`, `alpha_high` (nan: no end within `alpha_max`).
+    """
+    paths, roots, residual, stiffness, forces = (np.asarray(a) for a in _foot_leg_quasi_static_call(plant, float(alpha_max), int(num)))
+    ends = [_first_crossing(paths[d], forces[d].min(axis=-1)) for d in range(2)]
+    order = np.argsort(np.concatenate([paths[1][::-1], paths[0][1:]]))
+
+    def joined(a):  # negative half reversed, then the positive half without its repeated alpha = 0
+        return np.concatenate([a[1][::-1], a[0][1:]])[order]
+
+    return {"alpha": joined(paths), "y_e": joined(roots[..., 0]), "theta_e": joined(roots[..., 1]),
+            "F_sre": joined(forces[..., 0]), "F_sle": joined(forces[..., 1]), "residual": joined(residual),
+            "stiffness_min": joined(stiffness.min(axis=-1)), "alpha_low": -ends[1], "alpha_high": ends[0]}
+
+
+# The thesis's stabilisation range, read off Fig. 3.2 (§3.5), and the reading precision of a figure's axis.
+THESIS_STABILISATION_RANGE = 0.27
+FIGURE_READING_TOLERANCE = 0.005
+
+
+def quasi_static_figure(scenario, plant, out_dir: Path) -> dict:
+    """Fig. 3.2 of the true foot-leg plant (`<name>_fig3_2_quasi_static.png`) and its numbers for the claims."""
+    from ._plots import plot_quasi_static
+
+    qse = foot_leg_stabilisation_range(plant)
+    amplitude = float(np.max(np.abs(scenario.reference.get("amplitude", [0.0]))))
+    path = out_dir / f"{scenario.name}_fig3_2_quasi_static.png"
+    plot_quasi_static(scenario.title, qse, amplitude, path)
+    summary = {"alpha_low": qse["alpha_low"], "alpha_high": qse["alpha_high"], "reference_amplitude": amplitude,
+               "closed_form_alpha_star": float(plant.stabilisation_range()), "max_residual": float(qse["residual"].max()),
+               "min_stiffness": float(qse["stiffness_min"].min())}
+    return {"figures": [path.name], "quasi_static": summary}
+
+
+def quasi_static_claims(scenario, output, tag: str) -> list:
+    """Fig. 3.2 / (3.64)–(3.65): our stabilisation range against the thesis's ±0.27 rad, and the reference inside it."""
+    q = output.get("quasi_static")
+    if q is None:
+        return []
+    low, high, amp = q["alpha_low"], q["alpha_high"], q["reference_amplitude"]
+    off = max(abs(high - THESIS_STABILISATION_RANGE), abs(low + THESIS_STABILISATION_RANGE))
+    rng = f"ours [{low:.4f}, {high:.4f}] rad (Newton on Phi_u = 0; the closed form of spec §7.1 gives ±{q['closed_form_alpha_star']:.4f})"
+    return [
+        _claim(f"{tag}: the quasi-static stabilisation range (3.64)–(3.65) is the thesis's alpha in [-0.27, +0.27] rad "
+               f"(Fig. 3.2, read to ±{FIGURE_READING_TOLERANCE:g} rad)", bool(np.isfinite(off) and off <= FIGURE_READING_TOLERANCE),
+               f"{rng}; largest difference {off:.4f} rad"),
+        _claim(f"{tag}: the reference amplitude A = {amp:g} rad (§3.5) lies inside the computed stabilisation range",
+               bool(low <= -amp and amp <= high), f"{rng}; margin {min(high - amp, -amp - low):.4f} rad"),
+        _claim(f"{tag}: the QSE branch solves Phi_u = 0 and is stable (dPhi_u/dq_u positive definite) along the whole computed branch, |alpha_0| <= 0.4 rad",
+               q["max_residual"] <= 1e-8 and q["min_stiffness"] > 0,
+               f"max |Phi_u| = {q['max_residual']:.2g}, min eigenvalue of dPhi_u/dq_u = {q['min_stiffness']:.4g}", kind="construction"),
+    ]
 
 
 # --------------------------------------------------------------------------------------------- sweep
@@ -554,14 +685,15 @@ def _stack_claims(scenario, output, tag):
 @register_claims("ch3-c1-foot-leg")
 def _c1(scenario, output):
     return (_best_claims(scenario, output, "Condition 1") + _fall_claims(scenario, output, "Condition 1", (False, False, True))
-            + _gain_claims(scenario, output, "Condition 1") + _stack_claims(scenario, output, "Condition 1"))
+            + _gain_claims(scenario, output, "Condition 1") + _stack_claims(scenario, output, "Condition 1")
+            + quasi_static_claims(scenario, output, "Condition 1"))
 
 
 @register_claims("ch3-c2-foot-leg-push")
 def _c2(scenario, output):
     return (_best_claims(scenario, output, "Condition 2", needs_push=True)
             + _fall_claims(scenario, output, "Condition 2", (False, True, True), needs_push=True)
-            + _gain_claims(scenario, output, "Condition 2"))
+            + _gain_claims(scenario, output, "Condition 2") + quasi_static_claims(scenario, output, "Condition 2"))
 
 
 @register_claims("ch3-c3-crane")

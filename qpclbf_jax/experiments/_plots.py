@@ -37,3 +37,40 @@ def plot_trajectories(scenario, trajectories: dict, reference, path):
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def plot_quasi_static(title: str, qse: dict, amplitude, path):
+    """Fig. 3.2: quasi-static spring forces (left) and foot angle (right) vs the leg angle, with the stabilisation range.
+
+    `qse` is `foot_leg_stabilisation_range`'s dict; the range ends are red dashed lines as in the thesis, and the
+    chosen reference amplitude ±A is drawn dotted, so one sees that the reference stays inside.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    alpha = qse["alpha"]
+    fig, (left, right) = plt.subplots(1, 2, figsize=(11, 4))
+    left.plot(alpha, qse["F_sre"], color="C0", label="$F_{sre}$ (right spring)")
+    left.plot(alpha, qse["F_sle"], color="C1", label="$F_{sle}$ (left spring)")
+    left.axhline(0.0, color="k", lw=0.6)
+    left.set_ylabel("quasi-static spring force (N)")
+    right.plot(alpha, qse["theta_e"], color="C2", label=r"$\theta_e$ (foot angle)")
+    right.set_ylabel(r"quasi-static foot angle $\theta_e$ (rad)")
+    for ax in (left, right):
+        for end in (qse["alpha_low"], qse["alpha_high"]):
+            if np.isfinite(end):
+                ax.axvline(end, color="r", ls="--", lw=1)
+        for a in (-amplitude, amplitude):
+            ax.axvline(a, color="gray", ls=":", lw=1)
+        ax.set_xlabel(r"leg angle $\alpha_0$ (rad)")
+        ax.grid(alpha=0.3)
+    left.plot([], [], color="r", ls="--", label=f"range [{qse['alpha_low']:.3f}, {qse['alpha_high']:.3f}] rad")
+    left.plot([], [], color="gray", ls=":", label=f"reference ±A = ±{amplitude:g} rad")
+    left.legend(fontsize=8, loc="upper center")
+    right.legend(fontsize=8, loc="upper left")
+    fig.suptitle(f"Fig. 3.2: quasi-static equilibria (3.64)–(3.65), {title}")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
