@@ -19,7 +19,7 @@ from ..controllers._qp_rclf_ch3 import QPRCLF, AdaptiveQPRCLF
 from ..estimators import KinematicKalmanFilter
 from ..laws._concurrent_learning import ConcurrentLearning
 from ..laws._robust_gain import AdaptiveRobustGain
-from ..plants._crane import OverheadCrane
+from ..plants._crane import HoistingCrane, OverheadCrane
 from ..plants._foot_leg import FootLeg
 from ..sim import GaussianNoise, RectangularPush, SumDisturbance, simulate
 from ._build import (
@@ -70,10 +70,24 @@ def _build_crane(spec):
     return plant.scaled(spec["parameter_scale"]) if spec["parameter_scale"] != 1.0 else plant
 
 
+_HOISTING_CRANE_FIELDS = {
+    "cart_mass": Field("number", 10.0, positive=True), "payload_mass": Field("number", 2.0, positive=True),
+    "hoist_mass": Field("number", 1.0, positive=True, doc="drum inertia / radius^2 (kg)"), "g": Field("number", 9.81, positive=True),
+    "parameter_scale": Field("number", 1.0, positive=True, doc="every mass multiplied by this"),
+}
+
+
+def _build_hoisting_crane(spec):
+    plant = HoistingCrane(**{k: spec[k] for k in _HOISTING_CRANE_FIELDS if k != "parameter_scale"})
+    return plant.scaled(spec["parameter_scale"]) if spec["parameter_scale"] != 1.0 else plant
+
+
 register_plant("foot_leg", PlantType(fields=_FOOT_LEG_FIELDS, build=_build_foot_leg, state_dim=6,
                                      perturb=lambda p, scale=1.0: p.scaled(scale), sweep_axes={"scale": 0.0}))
 register_plant("crane", PlantType(fields=_CRANE_FIELDS, build=_build_crane, state_dim=4,
                                   perturb=lambda p, scale=1.0: p.scaled(scale), sweep_axes={"scale": 0.0}))
+register_plant("hoisting_crane", PlantType(fields=_HOISTING_CRANE_FIELDS, build=_build_hoisting_crane, state_dim=6,
+                                           perturb=lambda p, scale=1.0: p.scaled(scale), sweep_axes={"scale": 0.0}))
 
 # --------------------------------------------------------------------------------------------- controllers
 _COMMON = {
@@ -215,7 +229,9 @@ def _noise(scenario, plant):
 
 TABLE_ROWS = {"foot_leg": ["RMSEt", "umax", "RMSu", "Fsr_max", "Fsl_max", "Fsr_min", "Fsl_min", "Fsr_min_late", "Fsl_min_late", "RMSExi",
                            "RMSExi_known"],
-              "crane": ["RMSEt", "umax", "RMSu", "RMSExi", "RMSExi_known", "theta_max"]}
+              "crane": ["RMSEt", "umax", "RMSu", "RMSExi", "RMSExi_known", "theta_max"],
+              "hoisting_crane": ["rmse_a1", "rmse_a2", "tail_error_a1", "tail_error_a2", "peak_u_a1", "peak_u_a2", "RMSExi",
+                                 "RMSExi_known", "theta_max", "l_min"]}
 
 
 # Column of `[thesis.table]` rows ([proposed, adaptive, baseline]) that a variant of each type is compared with.
@@ -270,12 +286,15 @@ def run_table(scenario, out_dir: Path, progress):
         results[variant["label"]] = {**std, **metrics, "estimate_final": np.asarray(final.estimate),
                                      "Kr_final": float(final.robust_gain), "Kr_max_reached": float(np.max(traj.discrete_states.robust_gain)),
                                      "Kr_mid": float(gain_at(traj.ts, traj.discrete_states.robust_gain, 0.5 * scenario.simulation["t_final"])),
-                                     "stack_count": int(final.stack.count), "stack_sigma_min": float(final.stack.sigma_min())}
+                                     "stack_count": int(final.stack.count), "stack_sigma_min": float(final.stack.sigma_min()),
+                                     **coordinate_metrics(plant, traj)}
         trajectories[variant["label"]] = traj
         progress(f"  done in {timings[variant['label']]['seconds_including_compile']:.1f} s")
     figures = plot_ch3(scenario, plant, model, reference, trajectories, out_dir)
     extra = quasi_static_figure(scenario, plant, out_dir) if isinstance(plant, FootLeg) else {}
     figures += extra.pop("figures", [])
+    if plant.num_active > 1:  # `plot_ch3` draws the first active coordinate only
+        figures.append(plot_active_coordinates(scenario, plant, reference, trajectories, out_dir))
     table = format_ch3_table(scenario, results)
     (out_dir / f"{scenario.name}_table.md").write_text(table + "\n")
     progress("\n" + table)
@@ -354,6 +373,79 @@ def plot_ch3(scenario, plant, model, reference, trajectories, out_dir: Path) -> 
         plt.close(fig)
         names.append(path.name)
     return names
+
+
+# --------------------------------------------------------------------------------------------- several active coordinates
+def coordinate_metrics(plant, traj) -> dict:
+    """Per active coordinate `i` (1-based): `rmse_a<i>` (over the metrics window), `peak_u_a<i>`, `tail_error_a<i>`.
+
+    `tail_error_a<i>` is $\max |e_i|$ over the second half of the saved run (the window of the n_a > 1 tracking
+    claim); `q_min` / `q_max` are the extremes of every coordinate (e.g. the rope length of the hoisting crane).
+    """
+    ts = np.asarray(traj.ts)
+    e = np.abs(np.asarray(traj.diagnostics.tracking_error)).reshape(ts.shape[0], -1)
+    tail = ts >= 0.5 * ts[-1]
+    q = np.asarray(traj.xs)[:, : plant.num_dof]
+    out = {"q_min": q.min(axis=0), "q_max": q.max(axis=0)}
+    for i in range(plant.num_active):
+        out[f"rmse_a{i + 1}"] = float(np.ravel(traj.metrics.rmse)[i])
+        out[f"peak_u_a{i + 1}"] = float(np.ravel(traj.metrics.peak_u)[i])
+        out[f"tail_error_a{i + 1}"] = float(e[tail, i].max())
+    if isinstance(plant, HoistingCrane):
+        out["l_min"] = float(q[:, 2].min())
+    return out
+
+
+def plot_active_coordinates(scenario, plant, reference, trajectories, out_dir: Path) -> str:
+    """Every active coordinate against its reference, its tracking error and its input (one row each), plus q_u."""
+    from ._plots import plot_active_tracking
+
+    path = out_dir / f"{scenario.name}_active_coordinates.png"
+    names = {HoistingCrane: (["swing angle theta (rad)"], ["cart x (m)", "rope length l (m)"], ["cart force u_x (N)", "hoist force u_l (N)"])}
+    n, l = plant.num_dof, plant.num_passive
+    passive, active, inputs = names.get(type(plant), ([f"q_u[{j}]" for j in range(l)], [f"q_a[{i}]" for i in range(n - l)],
+                                                      [f"u[{i}]" for i in range(n - l)]))
+    plot_active_tracking(f"{scenario.title} ({scenario.figure})", plant, reference, trajectories, scenario.variants,
+                         (passive, active, inputs), path)
+    return path.name
+
+
+# Tracking claim of the n_a > 1 example ([proposals] tracking_bound / swing_bound of its scenario).
+ACTIVE_TRACKING_BOUND = 0.05
+SWING_BOUND = np.pi / 4
+ROPE_MIN = 0.5
+
+
+def multi_active_claims(scenario, output, tag: str) -> list:
+    """Claims of a Ch.3 run with n_a > 1: per-coordinate tracking, the passive swing and rope bounded, better than the baseline."""
+    prop, _, base = _labels(scenario)
+    res = output["results"]
+    na = sum(1 for key in res[prop] if key.startswith("tail_error_a"))
+    claims = [_claim(f"{tag}: the plant has more than one actuated coordinate (n_a = {na})", na > 1,
+                     f"{na} active coordinates tracked", kind="construction")]
+    tails = [res[prop][f"tail_error_a{i + 1}"] for i in range(na)]
+    claims.append(_claim(f"{tag}: '{prop}' keeps every active coordinate within {ACTIVE_TRACKING_BOUND:g} of its reference over "
+                         f"the second half (max |e_i|, t >= T/2)", max(tails) <= ACTIVE_TRACKING_BOUND,
+                         ", ".join(f"max |e_{i + 1}| = {t:.4g}" for i, t in enumerate(tails))))
+    if base is not None:
+        ours = [res[prop][f"rmse_a{i + 1}"] for i in range(na)]
+        theirs = [res[base][f"rmse_a{i + 1}"] for i in range(na)]
+        claims.append(_claim(f"{tag}: '{prop}' tracks every active coordinate better (RMS e_i) than '{base}'",
+                             all(a < b for a, b in zip(ours, theirs, strict=True)),
+                             "; ".join(f"e_{i + 1}: {a:.4g} vs {b:.4g}" for i, (a, b) in enumerate(zip(ours, theirs, strict=True)))))
+    for v in scenario.variants:
+        r = res[v["label"]]
+        if "l_min" in r:
+            claims.append(_claim(f"{tag}: '{v['label']}' keeps the payload below the trolley and its swing bounded "
+                                 f"(|theta| <= pi/4, l >= {ROPE_MIN:g} m)", r["theta_max"] <= SWING_BOUND and r["l_min"] >= ROPE_MIN,
+                                 f"max |theta| = {r['theta_max']:.4g} rad, min l = {r['l_min']:.4g} m"))
+    return claims
+
+
+@register_claims("ch3-hoisting-crane-two-inputs")
+def _hoisting_crane_claims(scenario, output):
+    tag = "n_a = 2"
+    return multi_active_claims(scenario, output, tag) + _gain_claims(scenario, output, tag) + _stack_claims(scenario, output, tag)
 
 
 # --------------------------------------------------------------------------------------------- quasi-static equilibria

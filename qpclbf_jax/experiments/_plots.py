@@ -74,3 +74,55 @@ def plot_quasi_static(title: str, qse: dict, amplitude, path):
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def plot_active_tracking(title: str, plant, reference, trajectories: dict, variants, names, path):
+    """A Ch.3 run with several active coordinates: one row per active coordinate (position vs reference, tracking
+    error, input with its bounds) and a last row with the passive coordinates; every variant overlaid.
+
+    `names` is `(passive, active, inputs)`: axis labels with units, one per coordinate.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    passive, active, inputs = names
+    n, l = plant.num_dof, plant.num_passive
+    na = n - l
+    fig, axs = plt.subplots(na + 1, 3, figsize=(15, 3.2 * (na + 1)), squeeze=False)
+    ts0 = np.asarray(next(iter(trajectories.values())).ts)
+    ref = np.asarray([np.asarray(reference.value(t)) for t in ts0]).reshape(ts0.shape[0], -1)
+    for i in range(na):
+        axs[i, 0].plot(ts0, ref[:, i if ref.shape[1] > 1 else 0], "k--", lw=1, label="reference")
+    for k, (label, traj) in enumerate(trajectories.items()):
+        ts, xs, us = np.asarray(traj.ts), np.asarray(traj.xs), np.asarray(traj.us)
+        e = np.asarray(traj.diagnostics.tracking_error).reshape(ts.shape[0], -1)
+        for i in range(na):
+            axs[i, 0].plot(ts, xs[:, l + i], color=f"C{k}", lw=0.8, label=label)
+            axs[i, 1].plot(ts, e[:, i], color=f"C{k}", lw=0.8, label=label)
+            axs[i, 2].plot(ts, us[:, i], color=f"C{k}", lw=0.5, label=label)
+        for j in range(l):
+            axs[na, 0].plot(ts, xs[:, j], color=f"C{k}", lw=0.8, label=label)
+        axs[na, 1].plot(ts, np.asarray(traj.diagnostics.lyapunov), color=f"C{k}", lw=0.8, label=label)
+        axs[na, 2].plot(ts, np.asarray(traj.discrete_states.robust_gain), color=f"C{k}", lw=0.8, label=label)
+    for v in variants:
+        for i in range(na):
+            axs[i, 2].axhline(v["u_max"], color="r", ls=":", lw=0.8)
+            axs[i, 2].axhline(v["u_min"], color="r", ls=":", lw=0.8)
+    for i in range(na):
+        axs[i, 0].set_ylabel(active[i])
+        axs[i, 1].set_ylabel(f"tracking error of {active[i]}")
+        axs[i, 2].set_ylabel(inputs[i])
+    axs[na, 0].set_ylabel(", ".join(passive))
+    axs[na, 1].set_ylabel("CLF V(ζ)")
+    axs[na, 1].set_yscale("log")
+    axs[na, 2].set_ylabel("robust gain K_r")
+    for ax in axs.ravel():
+        ax.grid(alpha=0.3)
+        ax.set_xlabel("t (s)")
+    axs[0, 0].legend(fontsize=7, loc="upper right")
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)

@@ -6,7 +6,7 @@ from ._control_affine import (
     control_affine_view as control_affine_view,
     euler_lagrange as euler_lagrange,
 )
-from ._crane import OverheadCrane as OverheadCrane
+from ._crane import HoistingCrane as HoistingCrane, OverheadCrane as OverheadCrane
 from ._flexible_joint import (
     AbstractSeriesElasticChain as AbstractSeriesElasticChain,
     DoubleFlexibleJoint as DoubleFlexibleJoint,

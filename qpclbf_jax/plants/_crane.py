@@ -79,3 +79,91 @@ class OverheadCrane(AbstractUnderactuatedPlant):
         f = check_greater_than("OverheadCrane.scaled", "factor", as_inexact(factor), 0.0, scale_message)
         return eqx.tree_at(lambda p: tuple(getattr(p, n) for n in _PARAMETERS), self,
                            tuple(f * getattr(self, n) for n in _PARAMETERS))
+
+
+_HOIST_PARAMETERS = ("cart_mass", "payload_mass", "hoist_mass")
+
+
+class HoistingCrane(AbstractUnderactuatedPlant):
+    r"""Overhead crane with a hoist: $q = [\theta, x, \ell]$, one passive swing angle and two inputs ($n_a = 2$).
+
+    Not in the thesis: the Chapter 3 example with more than one actuated coordinate (the cart force and the
+    hoist force that winds the rope). The payload hangs at $(x + \ell\sin\theta,\ -\ell\cos\theta)$ on a massless
+    rope of variable length $\ell$; the hoist's drum is lumped into an equivalent mass $m_h$ moving with $\ell$.
+
+    $$M(q) = \begin{bmatrix}m\ell^2 & m\ell\cos\theta & 0\\ m\ell\cos\theta & M+m & m\sin\theta\\ 0 & m\sin\theta & m+m_h\end{bmatrix},
+    \qquad \mathcal V = -mg\ell\cos\theta.$$
+
+    The active rows, solved row-wise as (3.5)–(3.6) ($M_{aa}$ has a constant diagonal):
+
+    $$\ddot x = \vartheta_1\big[-\ddot\ell\sin\theta - 2\dot\ell\dot\theta\cos\theta - \ell(\ddot\theta\cos\theta - \dot\theta^2\sin\theta)\big] + \frac{u_x}{M+m},$$
+    $$\ddot\ell = \vartheta_2\big[\ell\dot\theta^2 + g\cos\theta - \ddot x\sin\theta\big] + \frac{u_\ell}{m+m_h},
+    \qquad \vartheta = \Big[\frac{m}{M+m},\ \frac{m}{m+m_h}\Big].$$
+
+    A positive $u_\ell$ lengthens the rope, so holding the payload takes $u_\ell \approx -mg$.
+
+    Attributes:
+        cart_mass: $M$ (kg).
+        payload_mass: $m$ (kg).
+        hoist_mass: $m_h$ (kg), the drum's inertia over its radius squared.
+        g: Gravity (m/s²).
+    """
+
+    num_dof: ClassVar[int] = 3
+    num_passive: ClassVar[int] = 1
+    state_dim: ClassVar[int] = 6
+    input_dim: ClassVar[int] = 2
+    disturbance_dim: ClassVar[int] = 3
+    # `lost`: an active coordinate more than 2 m off its reference (as `OverheadCrane`).
+    lost_bound: ClassVar[float] = 2.0
+
+    cart_mass: Float[Array, ""] = eqx.field(converter=as_float, default=10.0)
+    payload_mass: Float[Array, ""] = eqx.field(converter=as_float, default=2.0)
+    hoist_mass: Float[Array, ""] = eqx.field(converter=as_float, default=1.0)
+    g: Float[Array, ""] = eqx.field(converter=as_float, default=9.81)
+
+    def __check_init__(self):
+        for name in (*_HOIST_PARAMETERS, "g"):
+            value = getattr(self, name)
+            if jnp.shape(value) != ():
+                raise ValueError(f"HoistingCrane.{name} must be a scalar, got shape {jnp.shape(value)}.")
+            if not isinstance(value, jax.core.Tracer) and not float(value) > 0:
+                raise ValueError(f"HoistingCrane.{name} must be > 0, got {float(value)}.")
+
+    def mass_matrix(self, q):
+        r"""$M(q)$ in the order $[\theta, x, \ell]$."""
+        m = self.payload_mass
+        s, c, l = jnp.sin(q[0]), jnp.cos(q[0]), q[2]
+        zero = 0 * s
+        return jnp.stack([m * l**2, m * l * c, zero, m * l * c, m + self.cart_mass + zero, m * s,
+                          zero, m * s, m + self.hoist_mass + zero]).reshape(3, 3)
+
+    def potential_energy(self, q):
+        r"""$-mg\ell\cos\theta$ (the cart moves horizontally)."""
+        return -self.payload_mass * self.g * q[2] * jnp.cos(q[0])
+
+    def regressor(self, q, qdot, qddot):
+        r"""$Y = \mathrm{diag}(Y_x, Y_\ell)$ of the two active rows (class docstring)."""
+        s, c, l = jnp.sin(q[0]), jnp.cos(q[0]), q[2]
+        th_d, l_d = qdot[0], qdot[2]
+        y_x = -qddot[2] * s - 2 * l_d * th_d * c - l * (qddot[0] * c - th_d**2 * s)
+        y_l = l * th_d**2 + self.g * c - qddot[1] * s
+        zero = 0 * y_x
+        return jnp.stack([y_x, zero, zero, y_l]).reshape(2, 2)
+
+    def parameters(self):
+        r"""$\vartheta = [m/(M+m),\ m/(m+m_h)]$."""
+        m = self.payload_mass
+        return jnp.stack([m / (m + self.cart_mass), m / (m + self.hoist_mass)])
+
+    def with_payload(self, payload_mass: Float[ArrayLike, ""]) -> "HoistingCrane":
+        """The same crane carrying another payload (the natural uncertainty of a crane: the load it lifts)."""
+        m = check_greater_than("HoistingCrane.with_payload", "payload_mass", as_inexact(payload_mass), 0.0,
+                               lambda lower, got: f"must be a mass > {lower:g} kg, got {got}.")
+        return eqx.tree_at(lambda p: p.payload_mass, self, m)
+
+    def scaled(self, factor: Float[ArrayLike, ""]) -> "HoistingCrane":
+        """Every mass multiplied by `factor` (ϑ is a mass ratio: only the input gains B change)."""
+        f = check_greater_than("HoistingCrane.scaled", "factor", as_inexact(factor), 0.0, scale_message)
+        return eqx.tree_at(lambda p: tuple(getattr(p, n) for n in _HOIST_PARAMETERS), self,
+                           tuple(f * getattr(self, n) for n in _HOIST_PARAMETERS))
