@@ -377,7 +377,7 @@ def plot_ch3(scenario, plant, model, reference, trajectories, out_dir: Path) -> 
 
 # --------------------------------------------------------------------------------------------- several active coordinates
 def coordinate_metrics(plant, traj) -> dict:
-    """Per active coordinate `i` (1-based): `rmse_a<i>` (over the metrics window), `peak_u_a<i>`, `tail_error_a<i>`.
+    r"""Per active coordinate `i` (1-based): `rmse_a<i>` (over the metrics window), `peak_u_a<i>`, `tail_error_a<i>`.
 
     `tail_error_a<i>` is $\max |e_i|$ over the second half of the saved run (the window of the n_a > 1 tracking
     claim); `q_min` / `q_max` are the extremes of every coordinate (e.g. the rope length of the hoisting crane).

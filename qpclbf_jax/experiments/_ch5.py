@@ -15,6 +15,7 @@ import numpy as np
 
 from .._compile import jit
 from ..certificates import quadratic_clf
+from ..controllers._base import AbstractController
 from ..controllers._cl_qp_clbf_ch5 import SmootherCLQPCLBF
 from ..controllers._fcl_qp_clbf import (
     FCLQPCLBF,
@@ -154,6 +155,42 @@ register_controller("fcl_qp_clbf", ControllerType(fields=CH5_FIELDS, build=build
 register_controller("cl_qp_clbf", ControllerType(fields=CL_FIELDS, build=build_cl, check=_check_ch5))
 
 
+class HeldEstimate(AbstractController):
+    r"""A Chapter 5 adaptive controller with its adaptation switched off: $\dot{\hat\Theta} = 0$, $\hat\Theta \equiv \hat\Theta(0)$.
+
+    The spec's non-adaptive comparator (ch5 spec §9 [P], not in the thesis): "the same QP (5.39) with $\Gamma = 0$".
+    Everything else is the wrapped controller's (its QP, rows, filters and stack, which no longer act on $u$),
+    so the comparison isolates the adaptation. Written as a wrapper because the FCL law requires $\Gamma \succ 0$.
+
+    Attributes:
+        controller: The adaptive controller whose estimate is held (an `FCLQPCLBF`).
+    """
+
+    controller: FCLQPCLBF
+
+    def init(self, t0, x0):
+        r"""The wrapped controller's initial states ($\hat\Theta(0)$, filters, empty stack)."""
+        return self.controller.init(t0, x0)
+
+    def sample(self, t, x, continuous, discrete):
+        """The wrapped controller's QP at the held estimate."""
+        return self.controller.sample(t, x, continuous, discrete)
+
+    def rate(self, t, x, u, continuous, discrete):
+        r"""The wrapped rates with $\dot{\hat\Theta} = 0$ (the filters still run, as the wrapped controller's)."""
+        rate = self.controller.rate(t, x, u, continuous, discrete)
+        return eqx.tree_at(lambda r: r.theta_hat, rate, jnp.zeros_like(rate.theta_hat))
+
+
+def build_held_estimate(spec, model, reference):
+    """`HeldEstimate` of the FCL QP-CLBF built from the same table (its Γ never acts: any SPD value builds the law)."""
+    return HeldEstimate(build_fcl({**spec, "adaptation_gain": 1.0}, model, reference))
+
+
+register_controller("held_estimate_qp_clbf", ControllerType(
+    fields={k: v for k, v in CH5_FIELDS.items() if k != "adaptation_gain"}, build=build_held_estimate, check=_check_ch5))
+
+
 def _metrics_to_numpy(metrics):
     out = {}
     for f in dataclasses.fields(metrics):
@@ -216,6 +253,70 @@ def analyse_case(plant, controller, traj):
         "_series": {"ts": ts, "xs": xs, "us": us, "v_opt": np.asarray(traj.diagnostics.v_opt)[:, 0], "W": W, "W_dot": W_dot,
                     "a_hat": a_hat, "b_hat": b_hat, "h": h, "rel": rel},
     }
+
+
+def analyse_held_estimate(plant, controller, traj):
+    """The §10.3 metrics that exist without adaptation (no W: Γ = 0), for the `HeldEstimate` comparator.
+
+    There is deliberately no `param_error_final`: the thesis's convergence claims (`_case_claims`) read that key,
+    and the comparator's estimate does not move by design; `estimate_change` (max |Θ̂(t) − Θ̂(0)|) says so instead.
+    """
+    ts = np.asarray(traj.ts)
+    theta_hat = np.asarray(traj.controller_states.theta_hat)
+    theta = np.asarray(plant.theta)
+    a_hat, b_hat = (np.asarray(v) for v in estimates_from_theta(theta_hat))
+    rel = np.linalg.norm(theta_hat - theta, axis=1) / np.linalg.norm(theta)
+    h = np.asarray(traj.diagnostics.barrier)
+    e = np.asarray(traj.diagnostics.tracking_error)
+    nan = np.full(ts.shape, np.nan)
+    return {
+        "estimate_change": float(np.max(np.abs(theta_hat - np.asarray(controller.controller.theta0)[None]))),
+        "param_error_held": float(rel[-1]), "theta_hat_final": theta_hat[-1].tolist(), "a_hat_final": a_hat[-1].tolist(),
+        "b_hat_final": float(b_hat[-1]), "max_abs_u": float(np.abs(np.asarray(traj.us)).max()),
+        "min_h": h.min(axis=0).tolist() if h.size else [],
+        "time_min_h": float(ts[np.argmin(h.min(axis=1))]) if h.size else float("nan"),
+        "tracking_rms": float(np.sqrt(np.mean(e**2))), "tracking_rms_last_10s": float(np.sqrt(np.mean(e[ts >= ts[-1] - 10] ** 2))),
+        "_series": {"ts": ts, "xs": np.asarray(traj.xs), "us": np.asarray(traj.us), "v_opt": np.asarray(traj.diagnostics.v_opt)[:, 0],
+                    "W": nan, "W_dot": nan, "a_hat": a_hat, "b_hat": b_hat, "h": h, "rel": rel},
+    }
+
+
+def min_h_second_half(series) -> float:
+    r"""$\min_j \min_{t \ge T/2} h_j$ (nan without barrier rows): where the loop sits once FCL has learned."""
+    h, ts = series["h"], series["ts"]
+    return float(h[ts >= 0.5 * ts[-1]].min()) if h.size else float("nan")
+
+
+def comparator_claims(barriers: bool):
+    """Claims on the spec's non-adaptive comparator (§9 [P]) against the FCL QP-CLBF run in the same control mode."""
+
+    def claims(scenario, output):
+        res = output["results"]
+        out = []
+        for label, r in res.items():
+            if "estimate_change" not in r:
+                continue
+            fcl_label, fcl = next(((k, v) for k, v in res.items() if "param_error_final" in v and v["control"] == r["control"]),
+                                  (None, None))
+            out.append(_claim(f"'{label}': the estimate stays at its initial guess (Gamma = 0)", r["estimate_change"] == 0.0,
+                              f"max |Theta_hat(t) - Theta_hat(0)| = {r['estimate_change']:.3g}, relative parameter error held at "
+                              f"{r['param_error_held']:.3g}", kind="construction"))
+            if fcl is None:
+                continue
+            if not barriers:
+                out.append(_claim(f"(5.20) spec §9 comparator: without adaptation the tracking is only UUB; '{fcl_label}' tracks better "
+                                  f"than '{label}' over the last 10 s (RMS e)", fcl["tracking_rms_last_10s"] < r["tracking_rms_last_10s"],
+                                  f"{fcl['tracking_rms_last_10s']:.3g} vs {r['tracking_rms_last_10s']:.3g} "
+                                  f"(whole run {fcl['tracking_rms']:.3g} vs {r['tracking_rms']:.3g})"))
+            else:
+                ours, theirs = abs(fcl["min_h_second_half"]), abs(r["min_h_second_half"])
+                out.append(_claim(f"(5.27) spec §9 comparator: with Theta_tilde held the eZCBF rows leave a barrier offset; at its closest "
+                                  f"approach over the second half '{label}' sits farther from the boundary h = 0 (|min h|) than '{fcl_label}'",
+                                  theirs > ours, f"|min h| over t >= T/2: {theirs:.3g} (min h = {r['min_h_second_half']:.3g}) vs "
+                                  f"{ours:.3g} (min h = {fcl['min_h_second_half']:.3g})"))
+        return out
+
+    return claims
 
 
 def plot_case(scenario, plant, reference, series: dict, path):
@@ -292,9 +393,10 @@ def run_case(scenario, out_dir: Path, progress):
         traj = simulate(plant, controller, x0, **{**kwargs, "control": mode})
         jax.block_until_ready(traj)
         timings[label] = {"seconds_including_compile": time.perf_counter() - start}
-        analysis = analyse_case(plant, controller, traj)
+        analysis = (analyse_held_estimate if isinstance(controller, HeldEstimate) else analyse_case)(plant, controller, traj)
         series[label] = analysis.pop("_series")
-        results[label] = {**_metrics_to_numpy(traj.metrics), **analysis, "control": mode}
+        results[label] = {**_metrics_to_numpy(traj.metrics), **analysis, "control": mode,
+                          "min_h_second_half": min_h_second_half(series[label])}
     path = out_dir / f"{scenario.name}_trajectories.png"
     plot_case(scenario, plant, reference, series, path)
     return {"results": results, "timings": timings, "figures": [path.name]}
@@ -429,8 +531,8 @@ def _case_claims(thesis_time, barriers: bool, exact_params: bool):
     return claims
 
 
-register_claims("ch5-case1-mass-damper")(_case_claims(20.0, False, True))
-register_claims("ch5-case2-mass-damper-barriers")(_case_claims(None, True, False))
+register_claims("ch5-case1-mass-damper")(lambda s, o: _case_claims(20.0, False, True)(s, o) + comparator_claims(False)(s, o))
+register_claims("ch5-case2-mass-damper-barriers")(lambda s, o: _case_claims(None, True, False)(s, o) + comparator_claims(True)(s, o))
 register_claims("ch5-case3-underwater-vehicle")(_case_claims(10.0, False, True))
 register_claims("ch5-case4-underwater-vehicle-barriers")(_case_claims(None, True, True))
 
