@@ -1,15 +1,95 @@
-"""Straight-line solves for the few-by-few systems inside the closed loop.
+"""Straight-line products and solves for the few-by-few systems inside the closed loop.
 
 Under `vmap` on CPU, `jnp.linalg.solve` of a 3 x 3 system is a batched LAPACK call (an LU
 factorisation and two triangular solves, each a separate library call with its own overhead) at
 every solver stage of every step. Unrolled at trace time, the same elimination is a few dozen
 elementwise operations that XLA fuses with their neighbours. Larger systems keep LAPACK.
+
+The same holds for products: under `vmap`, `theta @ phi(x)` or `xi @ P @ xi` with an unbatched
+`theta`/`P` is an XLA `dot` over the batch. A dot is its own kernel (it fuses with nothing), wants its
+batched operand laid out as `(n, batch)` (so the state is transposed into a fresh buffer first) and
+is a full pass over the batch, once per solver stage. `dot`, `matvec` and `quadratic_form` write a
+product of static length <= `UNROLL_MAX` as an unrolled sum of elementwise products instead, which
+fuses with the code around it. Longer products keep `jnp`'s dot.
 """
 
+import functools
+
 import jax.numpy as jnp
-from jaxtyping import Array, Float
+from jaxtyping import Array, Bool, Float
 
 UNROLL_MAX = 6  # beyond this the unrolled code grows as n^3 ops and compile time with it
+
+
+def _unrolled_sum(terms):
+    # Left to right, as a sequential dot accumulates.
+    return functools.reduce(lambda a, b: a + b, terms)
+
+
+def dot(a: Float[Array, " n"], b: Float[Array, " n"]) -> Float[Array, ""]:
+    r"""$a^\top b$ of two vectors; unrolled into elementwise products when $n \le$ `UNROLL_MAX` (see the module)."""
+    a, b = jnp.asarray(a), jnp.asarray(b)
+    if a.ndim != 1 or b.shape != a.shape:
+        raise ValueError(f"dot: `a` and `b` must be vectors of one length, got shapes {a.shape} and {b.shape}.")
+    n = a.shape[0]
+    if n == 0 or n > UNROLL_MAX:
+        return jnp.dot(a, b)
+    return _unrolled_sum(a[i] * b[i] for i in range(n))
+
+
+def matvec(A: Float[Array, "n m"], x: Float[Array, " m"]) -> Float[Array, " n"]:
+    r"""$Ax$; unrolled into elementwise products when $m \le$ `UNROLL_MAX` and $n \le$ `UNROLL_MAX` (see the module)."""
+    A, x = jnp.asarray(A), jnp.asarray(x)
+    if A.ndim != 2 or x.ndim != 1 or A.shape[1] != x.shape[0]:
+        raise ValueError(f"matvec: `A` must be a matrix (n, m) and `x` a vector (m,), got shapes {A.shape} and {x.shape}.")
+    n, m = A.shape
+    if min(n, m) == 0 or max(n, m) > UNROLL_MAX:
+        return A @ x
+    return jnp.stack([_unrolled_sum(A[i, j] * x[j] for j in range(m)) for i in range(n)])
+
+
+def max_last(x: Float[Array, "*batch n"], initial: float | Array) -> Float[Array, "*batch"]:
+    r"""`jnp.max(x, axis=-1, initial=initial)`, as a chain of elementwise maxima when $n \le$ `UNROLL_MAX`.
+
+    Under `vmap` a reduction is a reduce kernel, and XLA's CPU reduce kernel recomputes whatever is
+    fused into it once per reduced element, unvectorised; elementwise maxima fuse with their
+    neighbours. NaN propagates as in `jnp.max`.
+    """
+    x = jnp.asarray(x)
+    n = x.shape[-1]
+    if n > UNROLL_MAX:
+        return jnp.max(x, axis=-1, initial=initial)
+    return functools.reduce(jnp.maximum, (x[..., i] for i in range(n)), jnp.full(x.shape[:-1], initial, x.dtype))
+
+
+def min_last(x: Float[Array, "*batch n"], initial: float | Array) -> Float[Array, "*batch"]:
+    """`jnp.min(x, axis=-1, initial=initial)`, as a chain of elementwise minima when short (see `max_last`)."""
+    x = jnp.asarray(x)
+    n = x.shape[-1]
+    if n > UNROLL_MAX:
+        return jnp.min(x, axis=-1, initial=initial)
+    return functools.reduce(jnp.minimum, (x[..., i] for i in range(n)), jnp.full(x.shape[:-1], initial, x.dtype))
+
+
+def any_last(x: Bool[Array, "*batch n"]) -> Bool[Array, "*batch"]:
+    """`jnp.any(x, axis=-1)`, as a chain of elementwise ors when short (see `max_last`)."""
+    x = jnp.asarray(x)
+    n = x.shape[-1]
+    if n > UNROLL_MAX:
+        return jnp.any(x, axis=-1)
+    return functools.reduce(jnp.logical_or, (x[..., i] for i in range(n)), jnp.zeros(x.shape[:-1], bool))
+
+
+def quadratic_form(P: Float[Array, "n n"], x: Float[Array, " n"]) -> Float[Array, ""]:
+    r"""$x^\top P x$ (no symmetry assumed), as `(x @ P) @ x`; unrolled when $n \le$ `UNROLL_MAX` (see the module)."""
+    P, x = jnp.asarray(P), jnp.asarray(x)
+    if P.ndim != 2 or x.ndim != 1 or P.shape != (x.shape[0], x.shape[0]):
+        raise ValueError(f"quadratic_form: `P` must be a square matrix (n, n) and `x` a vector (n,), "
+                         f"got shapes {P.shape} and {x.shape}.")
+    n = x.shape[0]
+    if n == 0 or n > UNROLL_MAX:
+        return x @ P @ x
+    return _unrolled_sum(_unrolled_sum(x[i] * P[i, j] for i in range(n)) * x[j] for j in range(n))
 
 
 def cholesky_unrolled(H: Float[Array, "*batch n n"]) -> list[list[Array]]:

@@ -12,6 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
+from .._linalg import dot, matvec, quadratic_form
 from .._misc import as_float, as_inexact
 from ._checks import check_positive, check_shape, check_square, check_symmetric, is_concrete
 from ._pwmnc import pwmnc
@@ -20,6 +21,9 @@ from ._riccati import integrator_chain, rapid_exponential_scaling, solve_care
 
 def _safe_norm(x: Float[Array, " *m"]) -> Float[Array, ""]:
     # Euclidean norm with gradient 0 (a valid subgradient) at x = 0 instead of NaN.
+    if x.ndim == 0:
+        # The same value (sqrt(x*x) = |x| in floating point) without the square root; jnp.abs alone has gradient 1 at 0.
+        return jnp.where(x != 0, jnp.abs(x), jnp.zeros_like(x))
     sq = jnp.sum(x * x)
     nonzero = sq > 0
     return jnp.where(nonzero, jnp.sqrt(jnp.where(nonzero, sq, jnp.ones_like(sq))), jnp.zeros_like(sq))
@@ -155,8 +159,10 @@ class AbstractCLF(eqx.Module):
 
 
 def _quadratic_lie_derivatives(P, F, G, xi):
-    P_xi = P @ xi
-    return 2.0 * P_xi @ (F @ xi), 2.0 * P_xi @ G
+    # Unrolled products (`qpclbf_jax._linalg`): under vmap a dot per product would not fuse.
+    P_xi = matvec(P, xi)
+    LGV = dot(P_xi, G) if G.ndim == 1 else matvec(G.T, P_xi)
+    return 2.0 * dot(P_xi, matvec(F, xi)), 2.0 * LGV
 
 
 def _block_sizes(G) -> tuple[int, int]:
@@ -252,7 +258,7 @@ class RESCLF(AbstractCLF):
     def value(self, xi: Float[ArrayLike, " n"]) -> Float[Array, ""]:
         r"""$V_\gamma = \xi^TP_\gamma\xi$ (2.28)."""
         xi = as_inexact(xi)
-        return xi @ self.P_gamma @ xi
+        return quadratic_form(self.P_gamma, xi)
 
     def lie_derivatives(self, xi: Float[ArrayLike, " n"]) -> tuple[Float[Array, ""], Float[Array, " *m"]]:
         r"""$L_FV_\gamma = \xi^T(P_\gamma F + F^TP_\gamma)\xi$ and $L_GV_\gamma = 2\xi^TP_\gamma G$ (2.32)."""
@@ -300,7 +306,7 @@ class QuadraticCLF(AbstractCLF):
     def value(self, xi: Float[ArrayLike, " n"]) -> Float[Array, ""]:
         r"""$V = \xi^TP\xi$ (3.23), (5.14)."""
         xi = as_inexact(xi)
-        return xi @ self.P @ xi
+        return quadratic_form(self.P, xi)
 
     def lie_derivatives(self, xi: Float[ArrayLike, " n"]) -> tuple[Float[Array, ""], Float[Array, " *m"]]:
         r"""$L_FV = \xi^T(PF + F^TP)\xi$, $L_GV = 2\xi^TPG$ (3.25), (5.16)."""

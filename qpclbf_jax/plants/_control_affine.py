@@ -15,6 +15,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float, PyTree
 
+from .._linalg import matvec
 from .._interfaces import AbstractPlant
 from .._misc import as_float
 
@@ -120,7 +121,7 @@ class ControlAffinePlant(AbstractPlant):
         out = self.nominal_drift(x)
         if self.regressor is not None:
             p_f = self.num_drift_parameters
-            out = out + self.regressor(x, self.params) @ self.theta[:p_f].astype(x.dtype)
+            out = out + matvec(self.regressor(x, self.params), self.theta[:p_f].astype(x.dtype))
         return out
 
     def g(self, x: Float[Array, " n"]) -> Float[Array, "n m"]:
@@ -151,7 +152,7 @@ class ControlAffinePlant(AbstractPlant):
             D = self.nominal_input_matrix(x)  # matched: d enters like u through the nominal g_0
         else:
             D = jnp.asarray(self.disturbance_matrix(x, self.params), x.dtype)
-        return self.f(x) + self.g(x) @ u.astype(x.dtype) + D @ d.astype(x.dtype)
+        return self.f(x) + matvec(self.g(x), u.astype(x.dtype)) + matvec(D, d.astype(x.dtype))
 
 
 # ---------------------------------------------------------------------- views of existing plants

@@ -14,6 +14,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from .._linalg import dot
 from .._misc import as_float
 from ._base import AbstractPlant
 
@@ -59,7 +60,7 @@ class AbstractIsolatedPlant(AbstractPlant):
 
     def highest_derivative(self, X, u, d):
         r"""$x^{(n)} = a^T\varphi(X) + b\phi(X)u + d$."""
-        return jnp.dot(self.a, self.regressor(X)) + self.b * self.gain_function(X) * u[0] + d[0]
+        return dot(self.a, self.regressor(X)) + self.b * self.gain_function(X) * u[0] + d[0]
 
     def vector_field(self, t, x, u, d):
         r"""$\dot X = [X_2, \dots, X_n,\ x^{(n)}]$."""

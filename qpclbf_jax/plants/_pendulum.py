@@ -8,6 +8,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
+from .._linalg import dot
 from .._misc import as_float, as_inexact
 from .._validation import check_greater_than, uncertainty_message
 from ._base import AbstractSecondOrderPlant
@@ -62,7 +63,7 @@ class InvertedPendulum(AbstractSecondOrderPlant):
 
     def drift(self, x):
         r"""$f(x) = \theta^T\Phi(x)$."""
-        return jnp.dot(self.theta, self.regressor(x))
+        return dot(self.theta, self.regressor(x))  # unrolled: under vmap a dot would not fuse
 
     def input_gain(self, x):
         """The constant control coefficient $b$."""

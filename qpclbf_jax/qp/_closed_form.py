@@ -189,9 +189,11 @@ def solve_scalar_slack_qp(
         & ~jnp.isnan(hl) & ~jnp.isnan(hu) & (hl < jnp.inf) & (hu > -jnp.inf)
     )
     violation = jnp.where(relaxed, soft_viol, zero)
+    # Component by component, not a reduction over the stacked `z`: under vmap a reduce kernel would
+    # recompute the whole QP once per reduced element.
     finite_out = (
-        jnp.all(jnp.isfinite(z), axis=-1)
-        & jnp.all(jnp.isfinite(multipliers), axis=-1)
+        jnp.isfinite(v) & jnp.isfinite(rho)
+        & jnp.isfinite(lam_clf) & jnp.isfinite(lam_lo) & jnp.isfinite(lam_up)
         & jnp.isfinite(violation)
     )
     bad = invalid | ~finite_out
@@ -204,9 +206,12 @@ def solve_scalar_slack_qp(
             QPStatus.inaccurate,
         ),
     )
+    # Zeroed component by component and then stacked, so that a caller's `z[0]` reads `v` itself (the
+    # slice of a stack folds away; the slice of a `where` over the stack would keep the stack alive).
+    zero_if_bad = lambda a: jnp.where(bad, 0, a)
     return QPSolution(
-        z=jnp.where(bad[..., None], 0, z),
-        multipliers=jnp.where(bad[..., None], 0, multipliers),
+        z=jnp.stack([zero_if_bad(v), zero_if_bad(rho)], axis=-1),
+        multipliers=jnp.stack([zero_if_bad(lam_clf), zero_if_bad(lam_lo), zero_if_bad(lam_up)], axis=-1),
         status=status,
         violation=jnp.where(bad, 0, violation),
     )

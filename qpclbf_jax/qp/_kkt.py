@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
-from .._linalg import backward_sub_t, forward_sub
+from .._linalg import backward_sub_t, forward_sub, matvec, max_last
 
 
 def _ldl_factor(get_M, m: int, rtol: float):
@@ -296,17 +296,19 @@ def scaled_kkt_residual(
     tiny = jnp.finfo(z.dtype).tiny
     lam = jnp.where(mask, lam, 0)
     absA, absz = jnp.abs(A), jnp.abs(z)
-    g = H @ z + c + A.T @ lam
-    t = jnp.maximum(jnp.abs(H) @ absz + jnp.abs(c) + absA.T @ jnp.abs(lam), tiny)
+    # Unrolled products and maxima for the few-by-few problems of the closed loop (`qpclbf_jax._linalg`):
+    # under vmap, dots and reductions here were the costliest kernels of a closed-loop step.
+    g = matvec(H, z) + c + matvec(A.T, lam)
+    t = jnp.maximum(matvec(jnp.abs(H), absz) + jnp.abs(c) + matvec(absA.T, jnp.abs(lam)), tiny)
     zeta = t / jnp.maximum(jnp.abs(jnp.diagonal(H)), tiny)
-    res = A @ z - b
-    s = jnp.maximum(jnp.abs(b) + absA @ (absz + zeta), tiny)
+    res = matvec(A, z) - b
+    s = jnp.maximum(jnp.abs(b) + matvec(absA, absz + zeta), tiny)
     zero = jnp.zeros((), z.dtype)
-    primal = jnp.max(jnp.where(mask, jnp.maximum(res, 0) / s, 0), initial=zero)
-    stat = jnp.max(jnp.abs(g) / t, initial=zero)
-    share = jnp.abs(lam) * jnp.max(absA / t[None, :], axis=1, initial=zero)
-    sign = jnp.max(jnp.where(lam < 0, share, 0), initial=zero)
-    comp = jnp.max(jnp.where(lam > 0, jnp.minimum(share, jnp.abs(res) / s), 0), initial=zero)
+    primal = max_last(jnp.where(mask, jnp.maximum(res, 0) / s, 0), zero)
+    stat = max_last(jnp.abs(g) / t, zero)
+    share = jnp.abs(lam) * max_last(absA / t[None, :], zero)
+    sign = max_last(jnp.where(lam < 0, share, 0), zero)
+    comp = max_last(jnp.where(lam > 0, jnp.minimum(share, jnp.abs(res) / s), 0), zero)
     out = jnp.maximum(jnp.maximum(primal, stat), jnp.maximum(sign, comp))
     # A NaN anywhere (an overflow) must read as a failed check, never as a pass.
     return jnp.where(jnp.isnan(out), jnp.ones_like(out), out)

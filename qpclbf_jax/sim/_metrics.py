@@ -4,6 +4,8 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
+from .._linalg import any_last, max_last, min_last
+
 
 class Metrics(eqx.Module):
     r"""Summary of one closed-loop run over the metric window.
@@ -68,12 +70,14 @@ class MetricsAccumulator(eqx.Module):
         """Add one sample (weight 0 outside the window)."""
         w = in_window.astype(self.count.dtype)
         e, edot = diag.tracking_error, diag.tracking_error_rate
+        # Unrolled reductions over the few outputs, inputs and barriers (`qpclbf_jax._linalg`): under vmap a
+        # reduce kernel would recompute the step's whole controller once per reduced element.
         if diag.barrier.shape[0] > 0:
-            violation = jnp.maximum(0.0, -jnp.min(diag.barrier))
+            violation = jnp.maximum(0.0, -min_last(diag.barrier, jnp.inf))
         else:
             violation = jnp.zeros_like(self.peak_violation)
         # A relative tolerance: the QP clips u exactly at the limit, which counts as saturated.
-        saturated = jnp.any(jnp.abs(u) >= diag.input_limit * (1 - 1e-9))
+        saturated = any_last(jnp.abs(u) >= diag.input_limit * (1 - 1e-9))
         return MetricsAccumulator(
             sum_e2=self.sum_e2 + w * e**2,
             sum_edot2=self.sum_edot2 + w * edot**2,
@@ -85,7 +89,7 @@ class MetricsAccumulator(eqx.Module):
             count_relaxed=self.count_relaxed + w * relaxed,
             count=self.count + w,
             # One max per sample: the `lost` test of `finalise`.
-            peak_error=jnp.maximum(self.peak_error, w * jnp.max(jnp.abs(e), initial=0.0)),
+            peak_error=jnp.maximum(self.peak_error, w * max_last(jnp.abs(e), 0.0)),
         )
 
     def finalise(self, dt, diverged, lost_bound=jnp.inf, lost_barrier_tolerance=jnp.inf) -> Metrics:

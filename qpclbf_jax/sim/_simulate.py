@@ -1,5 +1,6 @@
 """The closed loop: one `simulate` for every plant and controller of the library."""
 
+import functools
 import math
 
 import diffrax
@@ -10,6 +11,7 @@ from jaxtyping import Array, Bool, Float, PyTree
 
 from .._compile import filter_jit
 from .._interfaces import AbstractController, AbstractPlant, Diagnostics
+from .._linalg import any_last
 from .._validation import check_controller_gains, guard_traced_gains
 from ..qp import QPStatus
 from ._metrics import Metrics, MetricsAccumulator
@@ -58,7 +60,8 @@ class _ClosedLoopField(eqx.Module):
     continuous_control: bool = eqx.field(static=True, default=False)
 
     def __call__(self, t, y, args):
-        x, continuous = y
+        x_parts, continuous = y
+        x = _join_state(x_parts)
         u, discrete = args
         # The controller's continuous states (filters, adaptive laws) see the measured state too.
         x_meas = x if self.measurement_noise is None else x + self.measurement_noise(t)
@@ -67,7 +70,42 @@ class _ClosedLoopField(eqx.Module):
             u = self.controller.sample(t, x_meas, continuous, discrete)[0]
         dx = self.plant.vector_field(t, x, u, self.disturbance(t))
         dcont = self.controller.rate(t, x_meas, u, continuous, discrete)
-        return dx, dcont
+        return _split_state(dx, isinstance(x_parts, tuple)), dcont
+
+
+# The plant state is carried through the loop and the solver stages as one scalar per component up to
+# this size. Under vmap a state `x` of shape (n,) is an (batch, n) buffer: every solver stage then
+# writes a fresh interleaved buffer (a concatenate of its components) that the next stage reads back
+# component by component. One (batch,) array per component, as a hand-written loop carries, makes each
+# stage's update elementwise, so it fuses with the vector field around it. The values are the same
+# (every operation on a component is the same elementwise operation); beyond a few dozen components the
+# unrolled per-component code would only grow the program.
+SPLIT_STATE_MAX = 16
+
+
+def _split_state(x, split: bool):
+    return tuple(x[i] for i in range(x.shape[0])) if split else x
+
+
+def _join_state(parts):
+    # The plant and the controller see x as one vector; its slices x[i] then read the parts directly.
+    return jnp.stack(parts) if isinstance(parts, tuple) else parts
+
+
+def _within_bound(x_parts, bound: float):
+    r"""True when every component is finite and $|x_i| \le$ `bound`, from one comparison per component.
+
+    `|x_i| <= bound` is False for NaN and, with a finite bound, for $\pm\infty$ too, so no separate
+    finiteness test is needed; an infinite bound (the test off) keeps only the finiteness test.
+    """
+    parts = x_parts if isinstance(x_parts, tuple) else (x_parts,)
+    ok = (jnp.isfinite(p) if math.isinf(bound) else jnp.abs(p) <= bound for p in parts)
+    return functools.reduce(jnp.logical_and, (_all(o) for o in ok))
+
+
+def _all(flags):
+    # Unrolled for the few entries of a component or a controller state (`qpclbf_jax._linalg`).
+    return ~any_last(~jnp.ravel(flags)) if jnp.ndim(flags) else flags
 
 
 def _is_concrete(value) -> bool:
@@ -247,29 +285,32 @@ def _simulate(plant, controller, x0, disturbance, measurement_noise, solver, num
     acc0 = MetricsAccumulator.zeros(num_outputs, u_shape.shape[0], dtype)
 
     def step(carry, k):
-        x, continuous, discrete, acc, diverged = carry
+        x_parts, continuous, discrete, acc, diverged = carry
+        x = _join_state(x_parts)
         t = jnp.asarray(t0 + k * dt, dtype)  # a float32 run stays float32
         x_meas = x if measurement_noise is None else x + measurement_noise(t)
         u, discrete, diag = controller.sample(t, x_meas, continuous, discrete)
         in_window = (t >= t_start - 1e-12) & (t <= t_end + 1e-12) & ~diverged
         relaxed = diag.qp_status == QPStatus.relaxed._value
         acc = acc.update(diag, u, in_window, relaxed)
-        y = (x, continuous)
+        y = (x_parts, continuous)
         for j in range(substeps):  # static, small: unrolled
             ta, tb = t + j * h, t + (j + 1) * h
             state = solver.init(term, ta, tb, y, (u, discrete))
             y, _, _, _, _ = solver.step(term, ta, tb, y, (u, discrete), state, made_jump=True)
-        x_new, continuous_new = y
-        leaves = jax.tree_util.tree_leaves(y)
-        bad = jnp.logical_not(jnp.all(jnp.stack([jnp.all(jnp.isfinite(leaf)) for leaf in leaves])))
-        bad = bad | (jnp.max(jnp.abs(x_new)) > divergence_bound)
-        diverged_new = diverged | bad
+        x_parts_new, continuous_new = y
+        # The state's test reads its components (no stacked copy); the controller's continuous states
+        # need only be finite.
+        ok = _within_bound(x_parts_new, divergence_bound)
+        for leaf in jax.tree_util.tree_leaves(continuous_new):
+            ok = ok & _all(jnp.isfinite(leaf))
+        diverged_new = diverged | ~ok
         # Freeze a diverged member so that a vmapped sweep never propagates inf/NaN.
         keep = lambda new, old: jnp.where(diverged_new, old, new)
-        x_new = keep(x_new, x)
+        x_parts_new = jax.tree_util.tree_map(keep, x_parts_new, x_parts)
         continuous_new = jax.tree_util.tree_map(keep, continuous_new, continuous)
         record = (t, x, u, diag, continuous, discrete)
-        return (x_new, continuous_new, discrete, acc, diverged_new), record
+        return (x_parts_new, continuous_new, discrete, acc, diverged_new), record
 
     if checkpoint == "step":
         # prevent_cse=False: scan already keeps the remat separate, and the optimisation barrier of the
@@ -286,9 +327,10 @@ def _simulate(plant, controller, x0, disturbance, measurement_noise, solver, num
 
     if checkpoint == "block":
         block = jax.checkpoint(block, prevent_cse=False)
-    carry0 = (x0, continuous0, discrete0, acc0, jnp.asarray(False))
+    carry0 = (_split_state(x0, plant.state_dim <= SPLIT_STATE_MAX), continuous0, discrete0, acc0, jnp.asarray(False))
     num_blocks = num_steps // save_every
     (x_final, cont_final, disc_final, acc, diverged), records = jax.lax.scan(block, carry0, jnp.arange(num_blocks))
+    x_final = _join_state(x_final)
     ts, xs, us, diags, conts, discs = records
     return Trajectory(
         ts=ts, xs=xs, us=us, diagnostics=diags, controller_states=conts, discrete_states=discs,
