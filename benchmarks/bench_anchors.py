@@ -112,17 +112,23 @@ def arclf_pairing():
 
 
 def interleaved(fns, rounds):
-    """Run each zero-argument callable once per round, rotating the order; return per-round seconds by name."""
+    """Run each zero-argument callable once per round, rotating the order; return per-round seconds by name.
+
+    Each round holds wall seconds under the name and the process's CPU seconds under `name@cpu`. On a loaded
+    machine a pinned process is descheduled at random, which wall time counts and CPU time does not: there the
+    CPU-time ratio stays within a few % where the wall-time ratio of the same rounds spans 0.4-4x.
+    """
     names = list(fns)
     per_round = []
     for i in range(rounds):
         order = names[i % len(names):] + names[: i % len(names)]
         times = {}
         for name in order:
-            start = time.perf_counter()
+            start, start_cpu = time.perf_counter(), time.process_time()
             out = fns[name]()
             jax.block_until_ready(out)
             times[name] = time.perf_counter() - start
+            times[f"{name}@cpu"] = time.process_time() - start_cpu
         per_round.append(times)
     return per_round
 
@@ -168,6 +174,9 @@ def w1_section(cells, t_final, rounds, parallel_numba=False, shard=False):
         "ns_per_cell_step": {k: 1e9 * statistics.median(r[k] for r in per_round) / steps for k in fns},
         "library_over_hand_jax": summarise_ratio(per_round, "library", "hand_jax"),
         "library_over_numba": summarise_ratio(per_round, "library", "numba"),
+        # The same rounds in CPU seconds (core-seconds where a side runs on several cores; see `interleaved`).
+        "library_over_hand_jax_cpu": summarise_ratio(per_round, "library@cpu", "hand_jax@cpu"),
+        "library_over_numba_cpu": summarise_ratio(per_round, "library@cpu", "numba@cpu"),
         "numba_parallel": parallel_numba, "library_sharded": shard,
         "compile_s": {k: v[1] for k, v in compiled.items()},
         "max_abs_rmse_diff": {"hand_jax": agreement(outs["library"][0], outs["hand_jax"][0]),
@@ -257,7 +266,8 @@ def main():
     if one_core:
         for s in one_core["w1"]:
             print(f"W1 {s['cells']:>6} cells x {s['t_final']:g} s, one core: library {s['ns_per_cell_step']['library']:.1f} ns/cell-step, "
-                  f"{s['library_over_hand_jax']['median']:.2f}x the hand JAX loop, {s['library_over_numba']['median']:.2f}x Numba")
+                  f"{s['library_over_hand_jax']['median']:.2f}x the hand JAX loop ({s['library_over_hand_jax_cpu']['median']:.2f}x "
+                  f"in CPU time), {s['library_over_numba']['median']:.2f}x Numba")
         w2 = one_core["w2"]
         print(f"W2 121 cells x {w2['t_final']:g} s, one core: {w2['library_over_numba']['median']:.2f}x Numba")
     if two_core:
