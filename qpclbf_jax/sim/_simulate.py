@@ -54,14 +54,14 @@ class _ClosedLoopField(eqx.Module):
     plant: AbstractPlant
     controller: AbstractController
     disturbance: AbstractDisturbance
-    measurement_noise: AbstractDisturbance | None = None
     continuous_control: bool = eqx.field(static=True, default=False)
 
     def __call__(self, t, y, args):
         x, continuous = y
-        u, discrete = args
-        # The controller's continuous states (filters, adaptive laws) see the measured state too.
-        x_meas = x if self.measurement_noise is None else x + self.measurement_noise(t)
+        u, discrete, noise = args
+        # The controller's continuous states (filters, adaptive laws) see the measured state too, with the
+        # noise of the sample held over the period: one draw per sample, not one per solver stage.
+        x_meas = x if noise is None else x + noise
         if self.continuous_control:
             # Continuous-time feedback: the control law is re-evaluated at every solver stage.
             u = self.controller.sample(t, x_meas, continuous, discrete)[0]
@@ -161,8 +161,11 @@ def simulate(
         t_final: Horizon in s (a Python float; the number of steps is static).
         dt: Control period in s.
         disturbance: $d(t)$ entering the plant; none by default.
-        measurement_noise: Added to the state the controller reads, at the samples and inside the
-            solver stages of its continuous states (filters, adaptive laws); none by default.
+        measurement_noise: Added to the state the controller reads; none by default. It is evaluated
+            once per control sample, at $t_k$, and the value is held over $[t_k, t_{k+1})$: the
+            controller's continuous states (filters, adaptive laws) integrate the measurement of
+            the sample, $x(t) + n(t_k)$ inside the solver stages. For `GaussianNoise` with
+            `period = dt` this is its own hold; a noise that varies within a period is sampled.
         solver: A diffrax solver, used through its `init`/`step` with a fixed step (default `qpclbf_jax.sim.RK4()`; `diffrax.Heun()`, `diffrax.Euler()`, `diffrax.Tsit5()`, ... work too).
         substeps: Solver steps per control period.
         save_every: Save one sample in this many (metrics still use every sample).
@@ -236,7 +239,7 @@ def _simulate(plant, controller, x0, disturbance, measurement_noise, solver, num
               save_every, metrics_window, divergence_bound, lost_bounds, t0, checkpoint, continuous_control, unroll):
     dtype = jnp.result_type(x0, float)
     x0 = guard_traced_gains(controller, x0.astype(dtype))
-    term = diffrax.ODETerm(_ClosedLoopField(plant, controller, disturbance, measurement_noise, continuous_control))
+    term = diffrax.ODETerm(_ClosedLoopField(plant, controller, disturbance, continuous_control))
     t_start, t_end = metrics_window
     h = dt / substeps
     continuous0, discrete0 = controller.init(jnp.asarray(t0, dtype), x0)
@@ -246,10 +249,15 @@ def _simulate(plant, controller, x0, disturbance, measurement_noise, solver, num
     num_outputs = diag_shape.tracking_error.shape[0]
     acc0 = MetricsAccumulator.zeros(num_outputs, u_shape.shape[0], dtype)
 
+    def sample_noise(k):
+        return None if measurement_noise is None else measurement_noise(jnp.asarray(t0 + k * dt, dtype))
+
     def step(carry, k):
-        x, continuous, discrete, acc, diverged = carry
+        # `noise`: the measurement noise of this sample (t_k), held over [t_k, t_{k+1}), solver stages
+        # included (see `_ClosedLoopField`).
+        x, continuous, discrete, acc, diverged, noise = carry
         t = jnp.asarray(t0 + k * dt, dtype)  # a float32 run stays float32
-        x_meas = x if measurement_noise is None else x + measurement_noise(t)
+        x_meas = x if noise is None else x + noise
         u, discrete, diag = controller.sample(t, x_meas, continuous, discrete)
         in_window = (t >= t_start - 1e-12) & (t <= t_end + 1e-12) & ~diverged
         relaxed = diag.qp_status == QPStatus.relaxed._value
@@ -257,8 +265,8 @@ def _simulate(plant, controller, x0, disturbance, measurement_noise, solver, num
         y = (x, continuous)
         for j in range(substeps):  # static, small: unrolled
             ta, tb = t + j * h, t + (j + 1) * h
-            state = solver.init(term, ta, tb, y, (u, discrete))
-            y, _, _, _, _ = solver.step(term, ta, tb, y, (u, discrete), state, made_jump=True)
+            state = solver.init(term, ta, tb, y, (u, discrete, noise))
+            y, _, _, _, _ = solver.step(term, ta, tb, y, (u, discrete, noise), state, made_jump=True)
         x_new, continuous_new = y
         leaves = jax.tree_util.tree_leaves(y)
         bad = jnp.logical_not(jnp.all(jnp.stack([jnp.all(jnp.isfinite(leaf)) for leaf in leaves])))
@@ -269,7 +277,10 @@ def _simulate(plant, controller, x0, disturbance, measurement_noise, solver, num
         x_new = keep(x_new, x)
         continuous_new = jax.tree_util.tree_map(keep, continuous_new, continuous)
         record = (t, x, u, diag, continuous, discrete)
-        return (x_new, continuous_new, discrete, acc, diverged_new), record
+        # The next sample's noise is drawn here and carried: a carried value is computed once, whereas a draw
+        # used where it is drawn is recomputed by XLA inside every fusion that reads it (5 copies of a normal's
+        # inverse-erf polynomial per step, measured: 3x the noise-free step).
+        return (x_new, continuous_new, discrete, acc, diverged_new, sample_noise(k + 1)), record
 
     if checkpoint == "step":
         # prevent_cse=False: scan already keeps the remat separate, and the optimisation barrier of the
@@ -286,9 +297,9 @@ def _simulate(plant, controller, x0, disturbance, measurement_noise, solver, num
 
     if checkpoint == "block":
         block = jax.checkpoint(block, prevent_cse=False)
-    carry0 = (x0, continuous0, discrete0, acc0, jnp.asarray(False))
+    carry0 = (x0, continuous0, discrete0, acc0, jnp.asarray(False), sample_noise(0))
     num_blocks = num_steps // save_every
-    (x_final, cont_final, disc_final, acc, diverged), records = jax.lax.scan(block, carry0, jnp.arange(num_blocks))
+    (x_final, cont_final, disc_final, acc, diverged, _), records = jax.lax.scan(block, carry0, jnp.arange(num_blocks))
     ts, xs, us, diags, conts, discs = records
     return Trajectory(
         ts=ts, xs=xs, us=us, diagnostics=diags, controller_states=conts, discrete_states=discs,
