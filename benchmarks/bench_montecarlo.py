@@ -1,9 +1,12 @@
 """Monte Carlo benchmark: 10,000 QP-ARCLF members, 30 s at 1 kHz each, on one CPU device and sharded over 4.
 
 Each member samples Δθ, Δb ~ U(−0.5, 0.5), x(0) ~ U(±0.1)², a rectangular push d ~ U(0, 2) N·m of 0.2 s
-starting at t ~ U(5, 25) s, and a measurement-noise table (σ = 1e-3, one sample per control period, `TabulatedNoise`).
-Members run in `lax.map` chunks. The single-device and the 4-device runs are separate processes
-(the device count is fixed when JAX starts) and must agree to 1e-12 on every summary statistic.
+starting at t ~ U(5, 25) s, and a measurement-noise seed (σ = 1e-3, `GaussianNoise`: one sample per control period,
+drawn at the sample from `fold_in(key, k)`, so no member carries a table). The run is `monte_carlo` itself, the
+call users make (chunks of 250 members per device, each one call of one compiled vmapped program); its time
+excludes compilation, which happens before `monte_carlo`'s first `progress(0, n)` report. The single-device and
+the 4-device runs are separate processes (the device count is fixed when JAX starts) and must agree to 1e-12 on
+every summary statistic.
 
     python benchmarks/bench_montecarlo.py [--quick] [--out benchmarks/results/montecarlo.json]
 """
@@ -30,8 +33,8 @@ def worker(members, t_final, chunk, shard):
     from qpclbf_jax.certificates import rapid_exponential_clf
     from qpclbf_jax.controllers import QPARCLF
     from qpclbf_jax.plants import InvertedPendulum
-    from qpclbf_jax.sim import RectangularPush, SinusoidReference, simulate
-    from qpclbf_jax.sweep import TabulatedNoise, monte_carlo, plot_histograms, sample_uniform, summarise
+    from qpclbf_jax.sim import GaussianNoise, RectangularPush, SinusoidReference, simulate
+    from qpclbf_jax.sweep import monte_carlo, plot_histograms, sample_uniform, summarise
 
     controller = QPARCLF(reference=SinusoidReference(0.5, 1.0), model=InvertedPendulum(),
                          clf=rapid_exponential_clf(jnp.eye(2), 2.0), robust_gain=1.2, slack_weight=100.0, u_max=3.0,
@@ -44,37 +47,24 @@ def worker(members, t_final, chunk, shard):
         s = sample_uniform(key, box)
         plant = InvertedPendulum().perturbed(s["delta_theta"], s["delta_b"])
         push = RectangularPush(s["push"], s["push_start"], 0.2)
-        # Drawn as one table per member: GaussianNoise's per-evaluation draws would dominate the run time.
-        noise = TabulatedNoise.draw(jax.random.fold_in(key, 99), jnp.array([1e-3, 1e-3]), num_periods=steps, period=DT)
+        noise = GaussianNoise(jax.random.fold_in(key, 99), jnp.array([1e-3, 1e-3]), DT)
         m = simulate(plant, controller, jnp.stack([s["x1"], s["x2"]]), t_final=t_final, dt=DT, disturbance=push,
                      measurement_noise=noise, save_every=steps).metrics  # unroll=1 (default): the faster loop here
         return {"rmse": m.rmse[0], "rmse_rate": m.rmse_rate[0], "rms_u": m.rms_u[0], "peak_u": m.peak_u[0],
                 "relaxed_fraction": m.relaxed_fraction, "diverged": m.diverged.astype(float), **s}
 
-    keys = jax.random.split(jax.random.PRNGKey(2026), members)  # what monte_carlo(member, PRNGKey(2026), members) uses
-    # Compiled ahead of time and run once, so the run time excludes compilation (the same cached runners
-    # as `monte_carlo`; 10,000 members divide evenly over 4 devices, so no padding).
+    # monte_carlo compiles its chunk program (after a memory check) and then reports progress(0, n) before the
+    # first chunk runs: the time to that report is the compile time, the rest is the run.
+    marks = {}
+
+    def progress(done, total):
+        marks.setdefault("run_start", time.perf_counter())
+
     start = time.perf_counter()
-    if shard:
-        from jax.sharding import NamedSharding, PartitionSpec
-
-        from qpclbf_jax.sweep import batch_mesh
-        from qpclbf_jax.sweep._sharding import _sharded_runner
-
-        mesh = batch_mesh()
-        keys = jax.device_put(keys, NamedSharding(mesh, PartitionSpec("batch")))
-        compiled = _sharded_runner(member, mesh, chunk).lower(keys).compile()
-    else:
-        from qpclbf_jax.sweep._sharding import single_device_runner
-
-        compiled = single_device_runner(member, chunk).lower(keys).compile()
-    compile_s = time.perf_counter() - start
-    start = time.perf_counter()
-    outputs = jax.block_until_ready(compiled(keys))
-    run_s = time.perf_counter() - start
-    if members <= 1000:  # the public entry point gives the same members (checked at small sizes only: it recompiles)
-        again = monte_carlo(member, jax.random.PRNGKey(2026), members, chunk_size=chunk, shard=shard).outputs
-        assert all(np.array_equal(np.asarray(again[k]), np.asarray(outputs[k])) for k in outputs)
+    result = monte_carlo(member, jax.random.PRNGKey(2026), members, chunk_size=chunk, shard=shard, progress=progress)
+    outputs = jax.block_until_ready(result.outputs)
+    end = time.perf_counter()
+    compile_s, run_s = marks["run_start"] - start, end - marks["run_start"]
     outputs = {k: np.asarray(v) for k, v in outputs.items()}
     summary = summarise(outputs)
     out_dir = Path(os.environ.get("QPCLBF_OUT", "."))
@@ -118,7 +108,7 @@ def main():
     speedup = runs["single"]["run_s"] / runs["sharded"]["run_s"]
     cores = os.cpu_count() or 1
     report = {
-        "benchmark": f"QP-ARCLF Monte Carlo: {members:,} members x {t_final:g} s at 1 kHz, lax.map chunks of {chunk}",
+        "benchmark": f"QP-ARCLF Monte Carlo: {members:,} members x {t_final:g} s at 1 kHz, monte_carlo in chunks of {chunk}",
         "sampled": ("Δθ, Δb ~ U(-0.5, 0.5); x(0) ~ U(±0.1)^2; push ~ U(0, 2) N·m for 0.2 s at t ~ U(5, 25) s; "
                     "measurement-noise seed (σ = 1e-3)"),
         "single_device": {k: v for k, v in runs["single"].items() if k != "summary"},

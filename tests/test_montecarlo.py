@@ -13,7 +13,7 @@ import pytest
 
 from qpclbf_jax.plants import InvertedPendulum
 from qpclbf_jax.sim import RectangularPush, simulate
-from qpclbf_jax.sweep import BrownianDisturbance, TabulatedNoise, monte_carlo, plot_histograms, sample_uniform, summarise
+from qpclbf_jax.sweep import BrownianDisturbance, monte_carlo, plot_histograms, sample_uniform, summarise
 
 from .helpers import make_qp_clf
 
@@ -78,17 +78,6 @@ def test_brownian_disturbance_integrates_to_brownian_increments():
     np.testing.assert_allclose(total, sigma * w, rtol=1e-9, atol=1e-9)  # telescoping increments
     np.testing.assert_allclose(float(jnp.var(total)), sigma**2 * steps * period, rtol=0.1)
     assert float(jnp.max(jnp.abs(inside))) < 1e-12
-
-
-def test_tabulated_noise_is_held_per_period_with_the_right_statistics():
-    noise = TabulatedNoise.draw(jax.random.PRNGKey(1), jnp.array([0.5, 2.0]), num_periods=20_000, period=1e-3)
-    np.testing.assert_allclose(np.std(np.asarray(noise.samples), axis=0), [0.5, 2.0], rtol=0.03)
-    k = 123
-    values = jax.vmap(noise)(jnp.array([k * 1e-3, (k + 0.5) * 1e-3, (k + 0.999) * 1e-3]))
-    np.testing.assert_array_equal(values, np.repeat(np.asarray(noise.samples[k])[None], 3, axis=0))
-    np.testing.assert_array_equal(noise(jnp.asarray(1e3)), noise.samples[-1])  # beyond the table: the last row
-    with pytest.raises(ValueError, match="num_periods"):
-        TabulatedNoise.draw(jax.random.PRNGKey(1), 1.0, num_periods=0, period=1e-3)
 
 
 _SHARDED = textwrap.dedent("""

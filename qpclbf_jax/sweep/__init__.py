@@ -5,7 +5,6 @@ from ._monte_carlo import (
     PERCENTILES as PERCENTILES,
     BrownianDisturbance as BrownianDisturbance,
     MonteCarloResult as MonteCarloResult,
-    TabulatedNoise as TabulatedNoise,
     monte_carlo as monte_carlo,
     plot_histograms as plot_histograms,
     sample_uniform as sample_uniform,
