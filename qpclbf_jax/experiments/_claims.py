@@ -500,6 +500,12 @@ def _theorem2_from_run(scenario, label, traj, full_rank):
     return claims
 
 
+def _strictly_below(a, b, rtol: float = 1e-9):
+    """a < b by more than round-off: two saturated peaks of 2 and 2 + 4e-16 are a tie, not "lower"."""
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    return a < b - rtol * np.maximum(np.abs(a), np.abs(b))
+
+
 @register_claims("e2.4-dbeta-grid")
 def _e2_4(scenario, output):
     axes = output["axes"]
@@ -523,8 +529,9 @@ def _e2_4(scenario, output):
                              f"decreasing along β in {shrinks_b if shrinks_b is None else f'{shrinks_b:.0%}'} of the steps (ties count as not)"))
         for metric, tag in (("rmse", "(b) RMSEx"), ("rms_u", "(c) RMSu"), ("peak_u", "(d) peak |u|")):
             a, b = res[ours][metric], res[base][metric]
-            claims.append(_claim(f"{tag}: the proposed is below '{base}' at every (d, β)", np.all(a < b),
-                                 f"lower in {np.mean(a < b):.0%} of cells; proposed {a.min():.3g}–{a.max():.3g}, baseline {b.min():.3g}–{b.max():.3g}"))
+            lower = _strictly_below(a, b)
+            claims.append(_claim(f"{tag}: the proposed is below '{base}' at every (d, β)", np.all(lower),
+                                 f"lower in {np.mean(lower):.0%} of cells (ties within 1e-9 relative, e.g. both saturated, are not lower); proposed {a.min():.3g}–{a.max():.3g}, baseline {b.min():.3g}–{b.max():.3g}"))
         claims.append(_claim(f"conclusion vs '{base}': lower Δv, RMSEx, RMSu and peak |u| for every β and d",
                              all(np.all(res[ours][m] <= res[base][m] - (0 if m != 'barrier_violation' else -1e-12)) for m in ("rmse", "rms_u", "peak_u"))
                              and np.all(dv <= bv + 1e-12), "all four metrics at every cell"))
