@@ -857,6 +857,8 @@ def _theorem_claims(scenario, output, tag):
     """Theorems 3–4 for every proposed variant, and Remarks 18–19 where the run has the α_Q check."""
     claims, radii = [], {}
     trajectories = output.get("trajectories", {})
+    if not trajectories or "true_upsilon" not in output:  # a result without its trajectories: nothing to bound
+        return []
     upsilon = output["true_upsilon"]
     pushed = pushes_in_window(scenario) > 0
     by_label = {v["label"]: v for v in scenario.variants}

@@ -238,7 +238,8 @@ def _e2_1(scenario, output):
 
 
 def _variant(scenario, label):
-    return next(v for v in scenario.variants if v["label"] == label)
+    """The scenario's variant called `label`, or None."""
+    return next((v for v in scenario.variants if v["label"] == label), None)
 
 
 def stack_information(stack):
@@ -257,6 +258,8 @@ def _theorem1_from_run(scenario, label, traj):
     from ..certificates import rapid_exponential_clf
 
     v = _variant(scenario, label)
+    if v is None:
+        return _claim(f"'{label}': Theorem 1 (2.51)", None, "the run is not one of the scenario's variants: its gains are unknown")
     clf = rapid_exponential_clf(np.asarray(v["Q"], float), v["gamma"])
     lam = np.linalg.eigvalsh(stack_information(traj.discrete_states.stack))
     rank = np.sum(lam > 1e-8 * np.maximum(lam[:, -1:], 1e-300), axis=1)  # HistoryStack.rank's tolerance
@@ -441,9 +444,11 @@ def _theorem2_from_run(scenario, label, traj, full_rank):
     from ..certificates._ultimate_bounds import arclbf_c1, arclbf_c2, arclbf_xi_radius
 
     v = _variant(scenario, label)
+    title = f"'{label}': Theorem 2 (2.81): ‖ξ‖ enters and stays in B_ξ(‖W̃(t)‖) after rank(H) = 4"
+    if v is None:
+        return [_claim(title, None, "the run is not one of the scenario's variants: its gains are unknown")]
     ts = np.asarray(traj.ts)
     full_rank = np.asarray(full_rank, bool)
-    title = f"'{label}': Theorem 2 (2.81): ‖ξ‖ enters and stays in B_ξ(‖W̃(t)‖) after rank(H) = 4"
     if not np.any(full_rank):
         return [_claim(title, None, "rank(H) = 4 never reached: the theorem's hypothesis is not met in this run")]
     window = ts >= ts[np.argmax(full_rank)]
