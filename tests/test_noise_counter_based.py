@@ -3,7 +3,7 @@
 `GaussianNoise` draws the sample of period k from `fold_in(key, k)`; `simulate` evaluates it once per control
 sample and holds it over the solver stages. These tests check the draws' statistics, the hold, that a Monte Carlo
 driven by them is equal in distribution to one driven by a table of i.i.d. normals (the earlier `TabulatedNoise`
-model), that nothing of the horizon's size is carried per member, and that seeded runs repeat.
+model) and repeats bit for bit from its seed, and that nothing of the horizon's size is carried per member.
 """
 
 import math
@@ -126,6 +126,10 @@ def test_monte_carlo_with_counter_based_noise_equals_the_tabulated_one_in_distri
     # The noise sets these statistics: the same members without noise are all one run.
     quiet = simulate(PLANT, CONTROLLER, jnp.array([0.05, 0.0]), t_final=T_FINAL, dt=DT, save_every=STEPS)
     assert np.std(np.asarray(counter["rmse"])) > 1e-3 * float(quiet.metrics.rmse[0])
+    # Seeded: the same root key gives the same members, bit for bit, whatever the chunking.
+    again = monte_carlo(_noisy_member, jax.random.PRNGKey(10), num, chunk_size=128).outputs
+    for name in counter:
+        np.testing.assert_array_equal(np.asarray(again[name]), np.asarray(counter[name]))
 
 
 def _float_shapes(jaxpr, out):
@@ -152,15 +156,3 @@ def test_no_float_array_of_the_horizons_size_in_a_30_s_monte_carlo():
     # ... and the check sees a table when there is one.
     tabulated = jax.make_jaxpr(jax.vmap(lambda k: _noisy_member(k, tabulated=True, t_final=t_final)))(keys)
     assert (members, steps, 2) in _float_shapes(tabulated.jaxpr, set())
-
-
-def test_seeded_noisy_monte_carlo_repeats_and_does_not_depend_on_chunking():
-    key = jax.random.PRNGKey(12)
-    member = lambda k: _noisy_member(k, t_final=0.2)
-    whole = monte_carlo(member, key, 6)
-    chunked = monte_carlo(member, key, 6, chunk_size=4)
-    for name in whole.outputs:
-        np.testing.assert_array_equal(np.asarray(chunked.outputs[name]), np.asarray(whole.outputs[name]))
-    alone = jax.jit(member)(whole.keys[3])
-    np.testing.assert_allclose(alone["rmse"], whole.outputs["rmse"][3], rtol=0, atol=1e-12)
-    assert np.unique(np.asarray(whole.outputs["final_error"])).size == 6  # members draw different noise

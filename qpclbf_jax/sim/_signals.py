@@ -123,7 +123,9 @@ class GaussianNoise(AbstractDisturbance):
     r"""Seeded white Gaussian noise, held over periods of length `period`.
 
     The value on $[k\,T, (k+1)T)$ is $\sigma\,\mathcal N(0, I)$ drawn from `fold_in(key, k)`, so it is a
-    pure function of time: the same `t` always gives the same sample, inside RK stages too.
+    pure function of time: the same `t` always gives the same sample, inside RK stages too. Nothing is
+    stored per period (a counter-based draw), so a run's memory does not grow with its horizon; as
+    `simulate`'s `measurement_noise` it is drawn once per control sample and held over the period.
 
     Attributes:
         key: PRNG key (batch it to vmap over seeds).
