@@ -124,3 +124,79 @@ def test_theorem3_claims_untested_without_rank():
     inputs["full"] = inputs["full_rank"] = np.zeros(inputs["ts"].shape, bool)
     claims, radii = irclf_theorem3_claims("p", inputs, alpha_q=1.0, lam_min_P=1.0, eta1=[1.0], eta2=[1.0], tag="t")
     assert radii is None and [c["held"] for c in claims] == [None, None]
+
+
+# --------------------------------------------------------------------------------------------- Theorem 4, Remark 18
+def test_acceleration_oracle_gives_the_plants_qddot_consistent_with_the_true_upsilon():
+    """The oracle's q̈ (left limit, input u_{k-1}) makes a recorded point exact: Ψ(q, q̇, q̈, u) Υ = q̈_a − B0 u to round-off,
+    with Υ = [ϑ_true; B_true − B0] of a model 40 % off (the regressor is built apart from the equations of motion)."""
+    import jax
+    import jax.numpy as jnp
+
+    from qpclbf_jax.estimators import ExactAccelerations
+    from qpclbf_jax.plants import FootLeg
+
+    plant = FootLeg()
+    model = plant.scaled(1 / 1.4)
+    oracle = ExactAccelerations(plant)
+    b0 = model.control_map(jnp.zeros((3,)))
+    upsilon = plant.augmented_parameters(b0)
+    keys = jax.random.split(jax.random.PRNGKey(3), 3)
+    for q, qd, u in zip(0.1 * jax.random.normal(keys[0], (5, 3)), jax.random.normal(keys[1], (5, 3)),
+                        50.0 * jax.random.normal(keys[2], (5, 1)), strict=True):
+        qdd = oracle.accelerations(q, qd, u)
+        # Independent of the oracle: the plant's own vector field at (q, q̇) under u.
+        np.testing.assert_array_equal(np.asarray(qdd), np.asarray(plant.vector_field(0.0, jnp.concatenate([q, qd]), u, jnp.zeros(3))[3:]))
+        psi = model.augmented_regressor(q, qd, qdd, u)
+        np.testing.assert_allclose(np.asarray(psi @ upsilon), np.asarray(qdd[2:] - b0 * u), rtol=0, atol=1e-10)
+    # The switch: off, the filter's values pass through bit for bit; on, the oracle's point at this sample with u_{k-1}.
+    q, qd, u_prev = jnp.array([0.01, 0.02, 0.03]), jnp.array([0.1, -0.2, 0.3]), jnp.array([7.0])
+    kalman = (jnp.full((3,), 0.123), jnp.full((3, 3), 0.456), jnp.array([-1.0]))
+    off = ExactAccelerations(plant, 0.0).choose(q, qd, u_prev, *kalman)
+    for got, want in zip(off, kalman, strict=True):
+        np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+    qdd, point, point_u = oracle.choose(q, qd, u_prev, *kalman)
+    np.testing.assert_array_equal(np.asarray(qdd), np.asarray(plant.accelerations(q, qd, u_prev, jnp.zeros(3))))
+    np.testing.assert_array_equal(np.asarray(point), np.asarray(jnp.stack([q, qd, qdd], axis=-1)))
+    np.testing.assert_array_equal(np.asarray(point_u), np.asarray(u_prev))
+    with pytest.raises(ValueError, match="enabled"):
+        ExactAccelerations(plant, 0.5)
+
+
+def _theorem4_inputs(kind):
+    ts = np.linspace(0.0, 20.0, 2001)
+    decay = np.exp(-0.5 * ts)
+    zeta = 2.0 * decay
+    ups = 1.0 * decay
+    if kind == "plateau":  # ultimately bounded: it decays, then sits at a constant size (Theorem 3 with C > 0)
+        zeta, ups = np.maximum(zeta, 0.05), np.maximum(ups, 0.02)
+    elif kind == "late_rise":
+        zeta = zeta + np.where(ts > 18.0, 0.5, 0.0)
+    elif kind == "diverged":
+        zeta = zeta.copy()
+        zeta[-3:] = np.nan
+    return {"ts": ts, "zeta_norm": zeta, "upsilon_error": ups, "eps_b": np.full(ts.shape, 1e-12), "lam_H1": np.full(ts.shape, 4.0),
+            "full": ts >= 2.0, "full_rank": ts >= 1.0, "slack_active": np.zeros(ts.shape, bool)}
+
+
+def test_theorem4_claim_held_for_convergence_and_not_held_otherwise():
+    from qpclbf_jax.experiments._ch3 import irclf_theorem4_claim
+
+    assert irclf_theorem4_claim("p", _theorem4_inputs("converging"), "t")["held"] is True
+    for kind in ("plateau", "late_rise", "diverged"):
+        claim = irclf_theorem4_claim("p", _theorem4_inputs(kind), "t")
+        assert claim["held"] is False and claim["kind"] == "finding", (kind, claim["detail"])
+    inputs = _theorem4_inputs("converging")
+    inputs["full"] = inputs["full_rank"] = np.zeros(inputs["ts"].shape, bool)
+    assert irclf_theorem4_claim("p", inputs, "t")["held"] is None
+
+
+def test_remark18_claims_direction():
+    from qpclbf_jax.experiments._ch3 import remark18_claims
+
+    kalman = {"B_zeta": 0.3, "C": 2.0, "lam_H1": 1.0, "late_max": 0.05}
+    exact = {"B_zeta": 1e-6, "C": 1e-5, "lam_H1": 1.2, "late_max": 1e-4}
+    assert [c["held"] for c in remark18_claims("t", "kf", "exact", kalman, exact)] == [True, True]
+    assert [c["held"] for c in remark18_claims("t", "kf", "exact", exact, kalman)] == [False, False]
+    mixed = {**exact, "late_max": 0.06}  # a smaller bound but a larger late error
+    assert [c["held"] for c in remark18_claims("t", "kf", "exact", kalman, mixed)] == [True, False]

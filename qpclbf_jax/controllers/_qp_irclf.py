@@ -25,6 +25,10 @@ Options beyond the literal thesis (static fields, literal reading by default):
   $\lvert b_{0,i} + \Delta\hat B_i\rvert \ge$ `EXACT_LOOP_GUARD` $\lvert b_{0,i}\rvert$ (same sign as $b_{0,i}$); the bound rows of
   (3.41) then use $\hat B = B_0 + \mathrm{diag}\,\Delta\hat B$, so they still bound the applied $u^*$.
 
+- `acceleration_oracle=ExactAccelerations(true_plant)`: an ORACLE, not an estimator: the true plant's $\ddot q$ at
+  the sample replaces the filter's in $\hat\Psi$ and in the recorded points, to meet Theorem 4's hypothesis of exact
+  accelerations in a check run (`estimators/_oracle.py`); never for deployment.
+
 All controller states are discrete (`ActiveSpaceState`): the CL term is too stiff for an explicit
 integrator at 1 ms (spec §4.5), and the thesis's laws run at the sample rate.
 
@@ -40,7 +44,7 @@ from jaxtyping import Array, Float, Int
 from .._misc import as_float
 from .._validation import check_controller_sizes
 from ..certificates import QuadraticCLF, rclf_row, robust_term_norm
-from ..estimators import KinematicKalmanFilter
+from ..estimators import ExactAccelerations, KinematicKalmanFilter
 from ..estimators._kalman import SmootherState
 from ..laws import HistoryStack, PredictionErrorGate
 from ..laws._concurrent_learning import ConcurrentLearning
@@ -204,11 +208,15 @@ def active_space_sample(ctrl, kind: str, adaptive_gain: bool, t, x, state: Activ
     begin = start & ~state.smoother.active
     smoother, done, smoothed, filtered = ctrl.estimator.smoother_update(state.smoother, q, qdot, jnp.asarray(start))
     qddot_hat = filtered[:, 2]
+    point_u = state.pending_u
+    oracle = getattr(ctrl, "acceleration_oracle", None)
+    if oracle is not None:  # Theorem 4's exact accelerations (an oracle, `estimators.ExactAccelerations`), when enabled
+        qddot_hat, smoothed, point_u = oracle.choose(q, qdot, state.u_prev, qddot_hat, smoothed, state.pending_u)
     stack, gate = state.stack, state.gate
     if learning:
         qs, qds, qdds = smoothed[:, 0], smoothed[:, 1], smoothed[:, 2]
-        psi_j = _regressor(model, kind, qs, qds, qdds, state.pending_u)
-        target_j = qdds[l:] - b0 * state.pending_u
+        psi_j = _regressor(model, kind, qs, qds, qdds, point_u)
+        target_j = qdds[l:] - b0 * point_u
         stack, gate, _ = offer_point(ctrl, stack, gate, psi_j, target_j, state.estimate, done)
 
     # 2. Error state, e = q_a^d − q_a (§3.4.2 B).
@@ -221,6 +229,16 @@ def active_space_sample(ctrl, kind: str, adaptive_gain: bool, t, x, state: Activ
     if exact_loop:
         v_ad = _regressor(model, kind, q, qdot, qddot_hat, jnp.zeros_like(state.u_prev)) @ state.estimate
         b_hat = b0 + state.estimate[-na:]
+        if oracle is not None:
+            # With the oracle on, the loop is solved with this sample's exact accelerations: q̈(u) is affine in u and
+            # Y linear in q̈, so v_ad(u) = Ψ(q, q̇, q̈(u), u)Υ̂ = v0 + G u (one active coordinate, checked at construction).
+            def v_of_u(u_):
+                return _regressor(model, kind, q, qdot, oracle.accelerations(q, qdot, u_), u_) @ state.estimate
+
+            zero_u = jnp.zeros_like(state.u_prev)
+            on = oracle.enabled > 0
+            v_ad = jnp.where(on, v_of_u(zero_u), v_ad)
+            b_hat = jnp.where(on, b0 + jnp.diagonal(jax.jacfwd(v_of_u)(zero_u)), b_hat)
         sign = jnp.sign(b0)
         b_lin = sign * jnp.maximum(sign * b_hat, EXACT_LOOP_GUARD * jnp.abs(b0))
     else:
@@ -253,6 +271,8 @@ def active_space_sample(ctrl, kind: str, adaptive_gain: bool, t, x, state: Activ
     u_star = (ref_ddot - v_opt - v_ad) / b_lin
     u = jnp.clip(u_star, ctrl.u_min, ctrl.u_max)
     if exact_loop:  # Ψ̂ with this sample's input: ξ̂ and the instantaneous CL term see the loop solved
+        if oracle is not None:  # ... and, with the oracle on, this sample's exact accelerations under that input
+            qddot_hat = jnp.where(oracle.enabled > 0, oracle.accelerations(q, qdot, u), qddot_hat)
         psi_hat = _regressor(model, kind, q, qdot, qddot_hat, u)
         v_ad = psi_hat @ state.estimate
 
@@ -304,6 +324,10 @@ class QPIRCLF(AbstractController):
         capacity: History-stack size $m$ (static).
         recording: `"novelty"` (Remark 16 as written) or `"prediction_error"` (module docstring) (static).
         u_loop: `"previous"` ($\hat U = \mathrm{diag}(u_{k-1})$, spec §9 #20) or `"exact"` (module docstring) (static).
+        acceleration_oracle: None (default: the accelerations are the Kalman filter's / smoother's), or an
+            `estimators.ExactAccelerations` ORACLE of the true plant, used where its `enabled` is 1: it exists to meet
+            Theorem 4's hypothesis of exact accelerations in a check run, not for deployment. With `u_loop="exact"`
+            (one active coordinate) the loop is solved with this sample's exact accelerations under its own input.
     """
 
     reference: AbstractReference
@@ -325,6 +349,7 @@ class QPIRCLF(AbstractController):
     capacity: int = eqx.field(static=True, default=31)
     recording: str = eqx.field(static=True, default="novelty")
     u_loop: str = eqx.field(static=True, default="previous")
+    acceleration_oracle: ExactAccelerations | None = None
 
     def __check_init__(self):
         check_controller_sizes("QPIRCLF", reference=self.reference, outputs=getattr(self.model, "num_active", None))
@@ -333,6 +358,12 @@ class QPIRCLF(AbstractController):
         check_recording("QPIRCLF", self.recording, self.record_outlier_factor, self.record_scale_rate)
         if self.u_loop not in U_LOOPS:
             raise ValueError(f"QPIRCLF.u_loop must be one of {U_LOOPS}, got {self.u_loop!r}.")
+        if self.acceleration_oracle is not None and not isinstance(self.acceleration_oracle, ExactAccelerations):
+            raise ValueError("QPIRCLF.acceleration_oracle must be None or an estimators.ExactAccelerations, "
+                             f"got {type(self.acceleration_oracle).__name__}.")
+        if self.acceleration_oracle is not None and self.u_loop == "exact" and self.model.num_active != 1:
+            raise ValueError("QPIRCLF.acceleration_oracle with u_loop = 'exact' solves the loop for one active coordinate; "
+                             f"got num_active = {self.model.num_active} (use u_loop = 'previous').")
         p = self.model.parameters().shape[0] + self.model.num_active
         for name in ("eta_instant", "eta_history"):
             if getattr(self.learning, name).shape not in ((), (p,)):

@@ -1,4 +1,4 @@
-"""State estimators: the kinematic Kalman filter and its fixed-point smoother."""
+"""State estimators: the kinematic Kalman filter and its fixed-point smoother; an acceleration oracle for Theorem 4 (not for deployment)."""
 
 from ._kalman import (
     KalmanState as KalmanState,
@@ -6,3 +6,4 @@ from ._kalman import (
     SignalSmoother as SignalSmoother,
     SmootherState as SmootherState,
 )
+from ._oracle import ExactAccelerations as ExactAccelerations

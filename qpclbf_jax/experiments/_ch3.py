@@ -9,6 +9,7 @@ Runners:
 import time
 from pathlib import Path
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -16,7 +17,7 @@ import numpy as np
 from .._compile import filter_jit
 from ..controllers._qp_irclf import QPIRCLF, RECORDING_RULES, U_LOOPS, error_state_clf
 from ..controllers._qp_rclf import QPRCLF, AdaptiveQPRCLF
-from ..estimators import KinematicKalmanFilter
+from ..estimators import ExactAccelerations, KinematicKalmanFilter
 from ..laws._concurrent_learning import ConcurrentLearning
 from ..laws._robust_gain import AdaptiveRobustGain
 from ..plants._crane import HoistingCrane, OverheadCrane
@@ -271,8 +272,19 @@ def run_table(scenario, out_dir: Path, progress):
     x0 = jnp.asarray(scenario.simulation["x0"])
     noise = _noise(scenario, plant)
     results, trajectories, timings = {}, {}, {}
-    for i, variant in enumerate(scenario.variants):
+    exact_check = scenario.experiment.get("exact_acceleration_check", False)
+    proposed = next((v for v in scenario.variants if v["type"] == "qp_irclf"), None)
+
+    def build(variant, oracle_enabled=0.0):
         controller = build_controller(variant, model, reference, scenario.simulation["dt"])
+        if exact_check and variant is proposed:
+            # The oracle rides along switched off (the filter's accelerations bit for bit), so that the exact-acceleration
+            # rerun changes a leaf only and reuses this compiled simulation.
+            controller = with_acceleration_oracle(controller, plant, oracle_enabled)
+        return controller
+
+    for i, variant in enumerate(scenario.variants):
+        controller = build(variant)
         progress(f"variant {i + 1}/{len(scenario.variants)} '{variant['label']}': simulating (compiling first)...")
         start = time.perf_counter()
         traj = simulate(plant, controller, x0, disturbance=disturbance, measurement_noise=noise, **kwargs)
@@ -302,7 +314,6 @@ def run_table(scenario, out_dir: Path, progress):
     output = {"results": results, "timings": timings, "figures": [*figures, f"{scenario.name}_table.md"],
               "true_upsilon": upsilon, "loop_gain": float(plant.loop_gain(jnp.zeros((plant.num_dof,)))[0, 0]), **extra}
     factor = scenario.experiment.get("decay_rate_check_factor", 0.0)
-    proposed = next((v for v in scenario.variants if v["type"] == "qp_irclf"), None)
     if factor > 0 and proposed is not None:
         # Remark 19: the proposed controller once more at factor x alpha_Q, all else equal. Only a leaf of the
         # controller changes, so the compiled simulation is reused: the cost is one run, no compile.
@@ -311,13 +322,32 @@ def run_table(scenario, out_dir: Path, progress):
         progress(f"Remark 19 check: '{label}': simulating...")
         start = time.perf_counter()
         controller = build_controller({**proposed, "decay_rate": rate}, model, reference, scenario.simulation["dt"])
+        if exact_check:
+            controller = with_acceleration_oracle(controller, plant, 0.0)
         trajectories[label] = jax.block_until_ready(simulate(plant, controller, x0, disturbance=disturbance, measurement_noise=noise,
                                                              **kwargs))
         timings[label] = {"seconds_including_compile": time.perf_counter() - start}
         output["decay_rate_check"] = {"base": proposed["label"], "check": label, "decay_rates": [proposed["decay_rate"], rate]}
+    if exact_check and proposed is not None:
+        # Theorem 4 / Remark 18: the proposed controller once more with the true plant's accelerations (an oracle) and
+        # noise-free measurements, all else equal. The noise keeps its structure with a zero std and the oracle is
+        # switched on by a leaf, so the compiled simulation is reused: one run, no compile.
+        label = f"{proposed['label']}, exact accelerations (oracle), no noise"
+        progress(f"Theorem 4 check: '{label}': simulating...")
+        start = time.perf_counter()
+        quiet = None if noise is None else eqx.tree_at(lambda n: n.std, noise, jnp.zeros_like(noise.std))
+        trajectories[label] = jax.block_until_ready(simulate(plant, build(proposed, 1.0), x0, disturbance=disturbance,
+                                                             measurement_noise=quiet, **kwargs))
+        timings[label] = {"seconds_including_compile": time.perf_counter() - start}
+        output["exact_acceleration_check"] = {"base": proposed["label"], "check": label}
     # The saved trajectories, for the theorem checks of the claims (not written to the JSON).
     output["trajectories"] = trajectories
     return output
+
+
+def with_acceleration_oracle(controller, plant, enabled):
+    """`controller` with the ORACLE `estimators.ExactAccelerations(plant, enabled)` attached (Theorem 4 checks only)."""
+    return eqx.tree_at(lambda c: c.acceleration_oracle, controller, ExactAccelerations(plant, enabled), is_leaf=lambda x: x is None)
 
 
 def plot_ch3(scenario, plant, model, reference, trajectories, out_dir: Path) -> list[str]:
@@ -853,8 +883,71 @@ def irclf_theorem3_claims(label, inputs, *, alpha_q, lam_min_P, eta1, eta2, tag,
     return claims, {"B_zeta": b_zeta, "B_upsilon": b_ups, "C": c, "lam_H1": lam_H1}
 
 
+# Theorem 4's "(ζ, Υ̃) → 0" on a finite run: the window after the stack is full is cut into this many equal parts, and
+# the largest norm of each part must fall, part after part, and by this factor from the first part to the last.
+CONVERGENCE_SEGMENTS = 4
+CONVERGENCE_FACTOR = 10.0
+
+
+def segment_maxima(ts, norm, window, segments=CONVERGENCE_SEGMENTS):
+    """Max of `norm` over each of `segments` equal time slices of the samples in `window` (NaN for an empty slice)."""
+    t = np.asarray(ts)[window]
+    x = np.asarray(norm)[window]
+    edges = np.linspace(t[0], t[-1], segments + 1)
+    parts = np.clip(np.searchsorted(edges, t, side="right") - 1, 0, segments - 1)
+    return np.array([np.max(x[parts == k]) if np.any(parts == k) else np.nan for k in range(segments)])
+
+
+def irclf_theorem4_claim(label, inputs, tag, note=""):
+    r"""Theorem 4 (exact accelerations, constant $\Delta B$): $(\zeta, \tilde\Upsilon) \to 0$, checked on a finite run.
+
+    A run can only show that the norms keep falling: an ultimately bounded trajectory (Theorem 3, $\mathcal C > 0$) sits
+    at a constant size inside its set, a converging one does not. Over the window where the stack is full (the rank
+    hypothesis; else where $H_s \succ 0$), cut into `CONVERGENCE_SEGMENTS` equal parts, held iff for both $\lVert\zeta\rVert$
+    and $\lVert\tilde\Upsilon\rVert$ every part's max is below the previous part's and the last part's max is at most
+    1/`CONVERGENCE_FACTOR` of the first part's (the tolerance is the run's own early size). A plateau, a late rise or a
+    non-finite run is NOT held. `inputs` as `irclf_bound_inputs`.
+    """
+    title = (f"{tag}: '{label}' Theorem 4: with exact accelerations and constant ΔB, (ζ, Υ̃) → 0: over the window after the "
+             f"stack is full, max ‖ζ‖ and max ‖Υ̃‖ fall in each of {CONVERGENCE_SEGMENTS} equal parts and by >= "
+             f"{CONVERGENCE_FACTOR:g}x from the first to the last")
+    window = inputs["full"] if np.any(inputs["full"]) else inputs["full_rank"]
+    if np.sum(window) < 2 * CONVERGENCE_SEGMENTS:
+        return _claim(title, None, "H_s never positive definite (or too few samples after): the theorem's rank hypothesis is not met")
+    ts = inputs["ts"]
+    parts, verdicts = [], []
+    for name, norm in (("‖ζ‖", inputs["zeta_norm"]), ("‖Υ̃‖", inputs["upsilon_error"])):
+        m = segment_maxima(ts, norm, window)
+        ok = bool(np.all(np.isfinite(m)) and np.all(np.diff(m) < 0) and m[-1] <= m[0] / CONVERGENCE_FACTOR)
+        verdicts.append(ok)
+        parts.append(f"{name} part maxima " + " → ".join(f"{x:.3g}" for x in m) + f" (first/last {m[0] / m[-1]:.3g}x)")
+    detail = (f"window t >= {float(ts[np.argmax(window)]):.3g} s ({'stack full' if np.any(inputs['full']) else 'H_s > 0'}); "
+              + "; ".join(parts) + f"; final ‖ζ‖ = {float(inputs['zeta_norm'][-1]):.3g}, ‖Υ̃‖ = {float(inputs['upsilon_error'][-1]):.3g}; "
+              f"ε_b = max ‖H_sΥ − b_s‖ = {float(np.max(inputs['eps_b'][window])):.3g} (0 for exact points)" + note)
+    return _claim(title, all(verdicts), detail)
+
+
+def remark18_claims(tag, base_label, check_label, base, check):
+    r"""Remark 18: the ultimate bounds scale with $\varepsilon_\Psi$: smaller $B_\zeta$ and late $\lVert\zeta\rVert$ with exact accelerations.
+
+    `base` / `check`: the radii dicts of `_theorem_claims` (`B_zeta`, `C`, `lam_H1`, `late_max`) of the run with the
+    filter's accelerations and of the one with exact accelerations, each with its own constants.
+    """
+    pair = (f"'{base_label}' (Kalman-filter accelerations, measurement noise on) → '{check_label}' (ε_Ψ = 0; the noise, which "
+            "enters through the filter's ε_Ψ and directly through the measured ζ, is off too); dΔB/dt = 0 in every run (ΔB constant)")
+    return [
+        _claim(f"{tag}: Remark 18: the ultimate bound B_ζ of Theorem 3 is smaller with exact accelerations (ε_Ψ → 0), each run's "
+               "own constants", check["B_zeta"] < base["B_zeta"],
+               f"B_ζ {base['B_zeta']:.3g} → {check['B_zeta']:.3g} (C = 2 ε_b {base['C']:.3g} → {check['C']:.3g}, λmin(H1) "
+               f"{base['lam_H1']:.3g} → {check['lam_H1']:.3g}); {pair}"),
+        _claim(f"{tag}: Remark 18: the tracking error's ultimate size is smaller with exact accelerations: max ‖ζ‖ over the "
+               "second half of the run", check["late_max"] < base["late_max"],
+               f"{base['late_max']:.4g} → {check['late_max']:.4g}; {pair}"),
+    ]
+
+
 def _theorem_claims(scenario, output, tag):
-    """Theorems 3–4 for every proposed variant, and Remarks 18–19 where the run has the α_Q check."""
+    """Theorems 3–4 for every proposed variant, and Remarks 18–19 where the run has the α_Q / exact-acceleration checks."""
     claims, radii = [], {}
     trajectories = output.get("trajectories", {})
     if not trajectories or "true_upsilon" not in output:  # a result without its trajectories: nothing to bound
@@ -863,9 +956,12 @@ def _theorem_claims(scenario, output, tag):
     pushed = pushes_in_window(scenario) > 0
     by_label = {v["label"]: v for v in scenario.variants}
     check = output.get("decay_rate_check")
+    exact = output.get("exact_acceleration_check")
     runs = [(v["label"], v, v["decay_rate"]) for v in scenario.variants if v["type"] == "qp_irclf"]
     if check is not None:
         runs.append((check["check"], by_label[check["base"]], check["decay_rates"][1]))
+    if exact is not None:
+        runs.append((exact["check"], by_label[exact["base"]], by_label[exact["base"]]["decay_rate"]))
     for label, v, rate in runs:
         if label not in trajectories:
             continue
@@ -877,9 +973,14 @@ def _theorem_claims(scenario, output, tag):
                                                  eta1=v["eta1"], eta2=v["eta2"], tag=tag, notes=notes)
         if radii[label] is not None:
             radii[label]["late_max"] = _late_max(inputs)
+        if exact is not None and label == exact["check"]:
+            claims.append(irclf_theorem4_claim(label, inputs, tag))
+            continue  # the exact-acceleration run enters the Theorem 4 and Remark 18 claims only
         if check is not None and label == check["check"]:
             continue  # the α_Q check run enters the Remark 19 claims only
         claims += cl
+        if exact is not None:
+            continue  # Theorem 4 is checked on the exact-acceleration rerun
         claims.append(_claim(f"{tag}: '{label}' Theorem 4: with exact accelerations and constant ΔB, (ζ, Υ̃) → 0", None,
                              f"hypothesis not met: the accelerations are Kalman-filter / smoother estimates (ε_b up to "
                              f"{float(np.max(inputs['eps_b'])):.3g}, 0 if exact); ΔB is constant (yes); for the record ‖ζ(T)‖ = "
@@ -894,9 +995,13 @@ def _theorem_claims(scenario, output, tag):
         claims.append(_claim(f"{tag}: Remark 19: the tracking error's ultimate size decreases as α_Q grows ({r1:g} → {r2:g}): "
                              "max ‖ζ‖ over the second half of the run", b["late_max"] < a["late_max"],
                              f"{a['late_max']:.4g} → {b['late_max']:.4g}"))
-        claims.append(_claim(f"{tag}: Remark 18: the ultimate bounds scale with the acceleration-estimation error ε_Ψ and dΔB/dt", None,
-                             "no run pair differs in ε_Ψ or dΔB/dt alone (ΔB is constant in every run, so dΔB/dt = 0); "
-                             f"on this run C = 2 ε_b = {a['C']:.3g} carries ε_Ψ, and both radii are linear in C by (3.54)"))
+        if exact is None:
+            claims.append(_claim(f"{tag}: Remark 18: the ultimate bounds scale with the acceleration-estimation error ε_Ψ and dΔB/dt", None,
+                                 "no run pair differs in ε_Ψ alone here (ΔB is constant in every run, so dΔB/dt = 0; the "
+                                 "exact-acceleration pair is Condition 1's `exact_acceleration_check`); "
+                                 f"on this run C = 2 ε_b = {a['C']:.3g} carries ε_Ψ, and both radii are linear in C by (3.54)"))
+    if exact is not None and radii.get(exact["base"]) and radii.get(exact["check"]):
+        claims += remark18_claims(tag, exact["base"], exact["check"], radii[exact["base"]], radii[exact["check"]])
     return claims
 
 

@@ -253,8 +253,12 @@ def _error_state(traj):
     return np.concatenate([np.asarray(traj.diagnostics.tracking_error), np.asarray(traj.diagnostics.tracking_error_rate)], axis=1)
 
 
-def _theorem1_from_run(scenario, label, traj):
-    """Theorem 1 (2.51) on one QP-ARCLF run: the constants read off the run, then `arclf_theorem_claim`."""
+def _theorem1_from_run(scenario, label, traj, theta_star=None, b_true=None, where=""):
+    """Theorem 1 (2.51) on one QP-ARCLF run: the constants read off the run, then `arclf_theorem_claim`.
+
+    `theta_star`, `b_true`: the true plant's values where the run is not on the scenario's `[plant]` (a sweep cell);
+    `where` names that cell in the claim.
+    """
     from ..certificates import rapid_exponential_clf
 
     v = _variant(scenario, label)
@@ -263,12 +267,13 @@ def _theorem1_from_run(scenario, label, traj):
     clf = rapid_exponential_clf(np.asarray(v["Q"], float), v["gamma"])
     lam = np.linalg.eigvalsh(stack_information(traj.discrete_states.stack))
     rank = np.sum(lam > 1e-8 * np.maximum(lam[:, -1:], 1e-300), axis=1)  # HistoryStack.rank's tolerance
-    theta_star = np.asarray(scenario.plant["theta"], float)
+    theta_star = np.asarray(scenario.plant["theta"] if theta_star is None else theta_star, float)
+    b_true = scenario.plant.get("b", 1.0) if b_true is None else float(b_true)
     us = np.asarray(traj.us)[:, 0]
     # ε̄_b = max|Δb u*| (b − b0 is constant here); ε̄_u = 0: the QP's bound rows keep |u*| <= u_max and the
     # pendulum does not saturate on its own, so the applied u is u* (spec Ch.2 §4.1).
-    eps_b = abs(scenario.plant.get("b", 1.0) - v["b0"]) * float(np.max(np.abs(us)))
-    return arclf_theorem_claim(label, np.asarray(traj.ts), _error_state(traj), np.asarray(traj.controller_states) - theta_star,
+    eps_b = abs(b_true - v["b0"]) * float(np.max(np.abs(us)))
+    return arclf_theorem_claim(label + where, np.asarray(traj.ts), _error_state(traj), np.asarray(traj.controller_states) - theta_star,
                                lam[:, 0], rank >= theta_star.size, eta_a=v["eta_a"], eta_b=v["eta_b"], P_gamma=np.asarray(clf.P_gamma),
                                alpha3=float(clf.alpha3), gamma=v["gamma"], robust_gain=v["robust_gain"], eps_b=eps_b, eps_u=0.0,
                                exact_targets=False)
@@ -381,6 +386,26 @@ def _e2_2(scenario, output):
         m = res[ours]["rmse_theta"]
         claims.append(_claim("(v) ... but stays in a small ball (weight RMSE < 0.25‖θ*‖ ≈ 0.354 in every cell; 'small' is our reading)",
                              np.all(m < 0.25 * np.sqrt(2)), f"max {m.max():.3g}"))
+    return claims + _trajectory_cell_claims(scenario, output)
+
+
+def _trajectory_cell_claims(scenario, output):
+    """Theorem 1 on the sweep cell rerun with its trajectory (`[experiment] trajectory_cell`), and the rerun equal to the cell."""
+    cell = output.get("trajectory_cell")
+    if cell is None or cell["label"] not in output.get("trajectories", {}):
+        return []
+    from ._build import build_plant, perturb_plant
+
+    plant_axes = {k: v for k, v in cell["point"].items() if "." not in k}  # the plant's axes (not controller. / disturbance.)
+    plant = perturb_plant(scenario.plant, build_plant(scenario.plant), **plant_axes)
+    where = " at the cell " + ", ".join(f"{k} = {v:+g}" for k, v in cell["point"].items())
+    claims = [_theorem1_from_run(scenario, cell["label"], output["trajectories"][cell["label"]], theta_star=np.asarray(plant.theta),
+                                 b_true=float(plant.b), where=where)]
+    if cell["grid_index"] is not None:
+        swept = float(np.asarray(output["results"][cell["label"]]["rmse"])[tuple(cell["grid_index"])])
+        claims.append(_claim(f"'{cell['label']}'{where}: the rerun with its trajectory saved is the sweep's cell (RMSEx equal to 1e-9)",
+                             abs(cell["rmse"] - swept) <= 1e-9 * max(1.0, abs(swept)), f"rerun {cell['rmse']:.12g}, sweep {swept:.12g}",
+                             kind="construction"))
     return claims
 
 

@@ -148,18 +148,22 @@ def run_surface(scenario, out_dir: Path, progress: Progress, batch_size: int | N
     num_cells = int(np.prod([len(v) for v in axes.values()]))
     steps = round(scenario.simulation["t_final"] / scenario.simulation["dt"])
     results, timings = {}, {}
+
+    def cell_run(variant, **point):
+        plant_axes, controller_axes, disturbance_axes = _split_point(point)
+        plant = perturb_plant(scenario.plant, plant0, **plant_axes) if plant_axes else plant0
+        # Swept gains enter the build as traced values: one compile for the whole grid.
+        controller = build_controller({**variant, **controller_axes}, model, reference, scenario.simulation["dt"])
+        specs = [dict(d) for d in scenario.disturbances]
+        for (index, name), value in disturbance_axes.items():
+            specs[int(index)][name] = value
+        disturbance = build_disturbance(specs)
+        return simulate(plant, controller, x0, disturbance=disturbance, **kwargs), plant, controller
+
     for i, variant in enumerate(scenario.variants):
 
         def cell(variant=variant, **point):
-            plant_axes, controller_axes, disturbance_axes = _split_point(point)
-            plant = perturb_plant(scenario.plant, plant0, **plant_axes) if plant_axes else plant0
-            # Swept gains enter the build as traced values: one compile for the whole grid.
-            controller = build_controller({**variant, **controller_axes}, model, reference, scenario.simulation["dt"])
-            specs = [dict(d) for d in scenario.disturbances]
-            for (index, name), value in disturbance_axes.items():
-                specs[int(index)][name] = value
-            disturbance = build_disturbance(specs)
-            traj = simulate(plant, controller, x0, disturbance=disturbance, **kwargs)
+            traj, plant, controller = cell_run(variant, **point)
             return _run_metrics(variant, traj, plant, controller)
 
         calls = "one vmapped call" if batch_size is None else f"vmapped batches of {min(batch_size, num_cells)}"
@@ -188,8 +192,26 @@ def run_surface(scenario, out_dir: Path, progress: Progress, batch_size: int | N
         plot_surfaces(x, y, surfaces, x_label=names[0], y_label=y_name, z_label=METRIC_LABELS.get(metric, metric),
                       title=f"{scenario.title} ({scenario.figure})", path=path, log_z=metric == "rmse" and spread)
         figures.append(path.name)
-    return {"axes": {k: v.tolist() for k, v in axis_values.items()}, "results": results, "timings": timings,
-            "figures": figures}
+    output = {"axes": {k: v.tolist() for k, v in axis_values.items()}, "results": results, "timings": timings,
+              "figures": figures}
+    point = (scenario.experiment or {}).get("trajectory_cell") or {}
+    if point:
+        # The sweep keeps no trajectories (memory): the first variant once more at one cell, saved, for the
+        # theorem checks of the claims. One un-vmapped run (its own compile).
+        variant = scenario.variants[0]
+        where = ", ".join(f"{k} = {v:+g}" for k, v in point.items())
+        progress(f"trajectory cell ({where}): '{variant['label']}' once more with its trajectory saved...")
+        start = time.perf_counter()
+        traj, _, _ = cell_run(variant, **{k: jnp.asarray(float(v)) for k, v in point.items()})
+        jax.block_until_ready(traj)
+        timings[f"{variant['label']} at the trajectory cell"] = {"seconds_including_compile": time.perf_counter() - start}
+        index = tuple(int(np.argmin(np.abs(axis_values[k] - point[k]))) for k in names)
+        on_grid = all(np.isclose(axis_values[k][j], point[k]) for k, j in zip(names, index, strict=True))
+        output["trajectory_cell"] = {"label": variant["label"], "point": {k: float(v) for k, v in point.items()},
+                                     "grid_index": list(index) if on_grid else None,
+                                     "rmse": float(np.ravel(traj.metrics.rmse)[0])}
+        output["trajectories"] = {variant["label"]: traj}
+    return output
 
 
 @register_runner("single")

@@ -75,10 +75,16 @@ _NOISE_FIELDS = {
 # Per-runner `[experiment]` tables. A runner missing here (registered by a user) keeps a free-form table.
 EXPERIMENT_FIELDS = {
     "single": {},
-    "surface": {},
+    "surface": {"trajectory_cell": Field("table", {}, doc="axis = value (one grid value per sweep axis): after the sweep, rerun "
+                                                        "the first variant at this cell with its trajectory saved (theorem checks); "
+                                                        "empty = off")},
     "ch3_table": {**_NOISE_FIELDS, "fall_after": Field("number", 0.5, nonnegative=True, doc="falls count after this time (s)"),
                   "decay_rate_check_factor": Field("number", 0.0, nonnegative=True,
-                                                   doc="rerun the proposed variant at this multiple of alpha_Q (Remark 19); 0 = off")},
+                                                   doc="rerun the proposed variant at this multiple of alpha_Q (Remark 19); 0 = off"),
+                  "exact_acceleration_check": Field("bool", False,
+                                                    doc="rerun the proposed variant with the true plant's accelerations (an "
+                                                        "oracle) and no measurement noise (Theorem 4, Remark 18); needs a "
+                                                        "run without disturbances")},
     "ch3_sweep": {**_NOISE_FIELDS,
                   "uncertainty": Field("vector", np.linspace(0.0, 1.0, 11).tolist(), greater_than=-1.0,
                                        doc="model = plant scaled by 1/(1 + value)"),
@@ -308,6 +314,14 @@ def parse_scenario(data: dict, source: str = "<dict>") -> Scenario:
     if not isinstance(thesis, dict):
         fail("thesis", "expected a table")
     experiment = _experiment("experiment", data.get("experiment", {}), head["runner"])
+    if head["runner"] == "surface":
+        _check_trajectory_cell("experiment.trajectory_cell", experiment["trajectory_cell"], sweep)
+    if head["runner"] == "ch3_table" and experiment["exact_acceleration_check"]:
+        if disturbances:
+            fail("experiment.exact_acceleration_check", "the oracle knows no disturbance (d = 0), so its accelerations are "
+                 f"exact only without one; expected no [[disturbance]], got {len(disturbances)}")
+        if not any(v["type"] == "qp_irclf" for v in variants):
+            fail("experiment.exact_acceleration_check", "expected a variant of type 'qp_irclf' to rerun")
     true_plant = plant_type.build(plant)  # plain arrays, nothing compiled: its sizes and `lost` defaults
     simulation = _simulation("simulation", data.get("simulation", {}), plant_type.state_dim, true_plant)
     reference = _typed("reference", data.get("reference", {}), REFERENCE_TYPES, default_type="sinusoid")
@@ -322,6 +336,22 @@ def parse_scenario(data: dict, source: str = "<dict>") -> Scenario:
         simulation=simulation, disturbances=disturbances, sweep=sweep, experiment=experiment, proposals=dict(proposals),
         thesis=thesis, source=source, notes=dict(notes),
     )
+
+
+def _check_trajectory_cell(where, cell, sweep):
+    """`trajectory_cell`: one value per sweep axis, each a value of that axis's grid (so the rerun is a cell of the sweep)."""
+    if not cell:
+        return
+    axes = sweep["axes"]
+    for name, value in cell.items():
+        if name not in axes:
+            fail(f"{where}.{name}", f"unknown axis; expected one of {sorted(axes)}")
+        check_field(f"{where}.{name}", value, Field("number"))
+        if not any(abs(value - a) <= 1e-9 * max(1.0, abs(a)) for a in axes[name]):
+            fail(f"{where}.{name}", f"expected a value of the axis grid {axes[name]}, got {value!r}")
+    missing = sorted(set(axes) - set(cell))
+    if missing:
+        fail(f"{where}.{missing[0]}", f"required (one value per sweep axis: {sorted(axes)})")
 
 
 def _experiment(where, table, runner):
