@@ -200,3 +200,30 @@ def test_remark18_claims_direction():
     assert [c["held"] for c in remark18_claims("t", "kf", "exact", exact, kalman)] == [False, False]
     mixed = {**exact, "late_max": 0.06}  # a smaller bound but a larger late error
     assert [c["held"] for c in remark18_claims("t", "kf", "exact", kalman, mixed)] == [True, False]
+
+
+def _shipped(name):
+    import tomllib
+    from pathlib import Path
+
+    import qpclbf_jax.experiments as experiments
+
+    return tomllib.loads((Path(experiments.__file__).parent / "scenarios" / f"{name}.toml").read_text())
+
+
+def test_the_check_fields_are_validated():
+    """`exact_acceleration_check` needs a run without disturbances; `trajectory_cell` a grid value of every axis."""
+    from qpclbf_jax.experiments import parse_scenario
+
+    assert parse_scenario(_shipped("ch3-c1-foot-leg")).experiment["exact_acceleration_check"] is True
+    data = _shipped("ch3-c1-foot-leg")
+    data["disturbance"] = [{"type": "push", "magnitude": [0.0, 0.0, 10.0], "start": 1.0}]
+    with pytest.raises(ValueError, match="experiment.exact_acceleration_check"):
+        parse_scenario(data)
+    assert parse_scenario(_shipped("e2.2-arclf-surface")).experiment["trajectory_cell"] == {"delta_theta": 0.5, "delta_b": -0.5}
+    for cell, field in (({"delta_theta": 0.55, "delta_b": -0.5}, "trajectory_cell.delta_theta"),
+                        ({"delta_theta": 0.5}, "trajectory_cell.delta_b"), ({"delta_theta": 0.5, "delta_b": -0.5, "mass": 1.0}, "trajectory_cell.mass")):
+        data = _shipped("e2.2-arclf-surface")
+        data["experiment"] = {"trajectory_cell": cell}
+        with pytest.raises(ValueError, match=field):
+            parse_scenario(data)
