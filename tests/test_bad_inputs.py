@@ -67,7 +67,7 @@ C4, C4S, C5, C5S = "ch4-flexible-joint", "ch4-sweep-flexible-joint", "ch5-case1-
 SCENARIO_CASES = [
     # [experiment], per runner
     ("surface-experiment-key", E22, _set("experiment", measurement_noise=False), r"experiment\.measurement_noise",
-     r"takes no \[experiment\] settings"),
+     r"expected one of.*trajectory_cell"),
     ("single-experiment-key", E23, _set("experiment", also_continuous=True), r"experiment\.also_continuous", r"takes no"),
     ("ch3-misspelt-key", C1, _set("experiment", measurment_noise=False), r"experiment\.measurment_noise",
      r"did you mean 'measurement_noise'.*expected one of"),
