@@ -142,13 +142,20 @@ def test_acceleration_oracle_gives_the_plants_qddot_consistent_with_the_true_ups
     b0 = model.control_map(jnp.zeros((3,)))
     upsilon = plant.augmented_parameters(b0)
     keys = jax.random.split(jax.random.PRNGKey(3), 3)
-    for q, qd, u in zip(0.1 * jax.random.normal(keys[0], (5, 3)), jax.random.normal(keys[1], (5, 3)),
-                        50.0 * jax.random.normal(keys[2], (5, 1)), strict=True):
+
+    @jax.jit
+    @jax.vmap
+    def one(q, qd, u):
         qdd = oracle.accelerations(q, qd, u)
         # Independent of the oracle: the plant's own vector field at (q, q̇) under u.
-        np.testing.assert_array_equal(np.asarray(qdd), np.asarray(plant.vector_field(0.0, jnp.concatenate([q, qd]), u, jnp.zeros(3))[3:]))
-        psi = model.augmented_regressor(q, qd, qdd, u)
-        np.testing.assert_allclose(np.asarray(psi @ upsilon), np.asarray(qdd[2:] - b0 * u), rtol=0, atol=1e-10)
+        vf = plant.vector_field(0.0, jnp.concatenate([q, qd]), u, jnp.zeros(3))[3:]
+        return qdd, vf, model.augmented_regressor(q, qd, qdd, u) @ upsilon, qdd[2:] - b0 * u
+
+    qdd, vf, predicted, target = one(0.1 * jax.random.normal(keys[0], (5, 3)), jax.random.normal(keys[1], (5, 3)),
+                                     50.0 * jax.random.normal(keys[2], (5, 1)))
+    np.testing.assert_allclose(np.asarray(qdd), np.asarray(vf), rtol=1e-14, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(predicted), np.asarray(target), rtol=0, atol=1e-10)
+    assert float(np.max(np.abs(np.asarray(target)))) > 1.0  # a real test: the targets are not all zero
     # The switch: off, the filter's values pass through bit for bit; on, the oracle's point at this sample with u_{k-1}.
     q, qd, u_prev = jnp.array([0.01, 0.02, 0.03]), jnp.array([0.1, -0.2, 0.3]), jnp.array([7.0])
     kalman = (jnp.full((3,), 0.123), jnp.full((3, 3), 0.456), jnp.array([-1.0]))
@@ -156,7 +163,8 @@ def test_acceleration_oracle_gives_the_plants_qddot_consistent_with_the_true_ups
     for got, want in zip(off, kalman, strict=True):
         np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
     qdd, point, point_u = oracle.choose(q, qd, u_prev, *kalman)
-    np.testing.assert_array_equal(np.asarray(qdd), np.asarray(plant.accelerations(q, qd, u_prev, jnp.zeros(3))))
+    # lax.cond compiles its branch: equal to the eager evaluation to round-off (1 ulp seen), not bit for bit.
+    np.testing.assert_allclose(np.asarray(qdd), np.asarray(plant.accelerations(q, qd, u_prev, jnp.zeros(3))), rtol=1e-14, atol=1e-14)
     np.testing.assert_array_equal(np.asarray(point), np.asarray(jnp.stack([q, qd, qdd], axis=-1)))
     np.testing.assert_array_equal(np.asarray(point_u), np.asarray(u_prev))
     with pytest.raises(ValueError, match="enabled"):
