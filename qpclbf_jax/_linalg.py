@@ -48,6 +48,20 @@ def matvec(A: Float[Array, "n m"], x: Float[Array, " m"]) -> Float[Array, " n"]:
     return jnp.stack([_unrolled_sum(A[i, j] * x[j] for j in range(m)) for i in range(n)])
 
 
+def matmul(A: Float[Array, "n k"], B: Float[Array, "k m"]) -> Float[Array, "n m"]:
+    r"""$AB$; unrolled into elementwise products when $n, k, m \le$ `UNROLL_MAX` (see the module).
+
+    A transposed operand (`A.T`) costs nothing: its entries are read in place at trace time.
+    """
+    A, B = jnp.asarray(A), jnp.asarray(B)
+    if A.ndim != 2 or B.ndim != 2 or A.shape[1] != B.shape[0]:
+        raise ValueError(f"matmul: `A` must be a matrix (n, k) and `B` a matrix (k, m), got shapes {A.shape} and {B.shape}.")
+    (n, k), m = A.shape, B.shape[1]
+    if min(n, k, m) == 0 or max(n, k, m) > UNROLL_MAX:
+        return A @ B
+    return jnp.stack([jnp.stack([_unrolled_sum(A[i, p] * B[p, j] for p in range(k)) for j in range(m)]) for i in range(n)])
+
+
 def max_last(x: Float[Array, "*batch n"], initial: float | Array) -> Float[Array, "*batch"]:
     r"""`jnp.max(x, axis=-1, initial=initial)`, as a chain of elementwise maxima when $n \le$ `UNROLL_MAX`.
 

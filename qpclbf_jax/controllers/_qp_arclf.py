@@ -31,6 +31,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
+from .._linalg import dot
 from .._misc import as_float
 from .._validation import check_controller_sizes, regressor_size
 from ..certificates import RESCLF
@@ -89,13 +90,6 @@ class CLDiscreteState(eqx.Module):
     smoother: SmootherState | None
     smoothing_regressor: Float[Array, " r"] | None
     smoothing_control: Float[Array, ""] | None
-
-
-def _novel(stack: HistoryStack, regressor, threshold):
-    """The stack's novelty test, as a pre-check before spending the smoother on a point."""
-    norm = jnp.linalg.norm(regressor)
-    novelty = jnp.sum((regressor - stack.last[0]) ** 2) / jnp.maximum(norm, 1e-9)
-    return (norm > 1e-9) & (~stack.has_last | (novelty >= threshold))
 
 
 class QPARCLF(AbstractController):
@@ -179,7 +173,7 @@ class QPARCLF(AbstractController):
             stack, _ = stack.record(regressor, accel - self.b0 * p.control, self.record_threshold, p.valid)
             return discrete, stack, None
         phi = self.model.regressor(x)
-        start = _novel(stack, phi, self.record_threshold)
+        start = stack.is_novel(phi, self.record_threshold)  # a pre-check before spending the smoother on a point
         smoother, done, smoothed, _ = self.smoother.smoother_update(discrete.smoother, x[:1], x[1:2], start)
         target = smoothed[0, 2] - self.b0 * discrete.smoothing_control
         stack, _ = stack.record(discrete.smoothing_regressor, target, self.record_threshold, done)
@@ -191,7 +185,7 @@ class QPARCLF(AbstractController):
         discrete, stack, smoothing = self._record(discrete, t, x)
         xi, y_d_ddot = tracking_error_state(self.reference, t, x)
         phi = self.model.regressor(x)
-        v_ad = jnp.dot(theta_hat, phi)
+        v_ad = dot(theta_hat, phi)
         u, v_opt, rho, status, V = outer_layer(
             self.clf, self.robust_gain, self.slack_weight, self.u_max, self.b0, xi, y_d_ddot, v_ad
         )
@@ -225,7 +219,7 @@ class QPARCLF(AbstractController):
 
 def cl_lyapunov(controller: QPARCLF, xi, theta_tilde):
     r"""$V = \tfrac12\tilde\theta^T\eta^{-1}\tilde\theta + \tfrac12\xi^TP_\gamma\xi$ (2.43), with $\eta = \eta_a = \eta_b$."""
-    return 0.5 * jnp.dot(theta_tilde, theta_tilde) / controller.eta_a + 0.5 * controller.clf.value(xi)
+    return 0.5 * dot(theta_tilde, theta_tilde) / controller.eta_a + 0.5 * controller.clf.value(xi)
 
 
 

@@ -37,13 +37,21 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
+from .._linalg import dot, matmul, matvec, min_last
+
 _NORM_GUARD = 1e-9
+
+
+def _rows(regressors):
+    # The stored rows of all points, (m q, r): every sum over the stack below is a product with this matrix, which
+    # `_linalg` unrolls for the few-slot stacks of Chapter 2 (under vmap an XLA dot is a kernel of its own per step).
+    return jnp.reshape(regressors, (-1, regressors.shape[-1]))
 
 
 def _information(regressors, mask):
     # H = Σ_i mask_i Φ_iᵀ Φ_i  (r × r)
     weighted = regressors * mask[:, None, None].astype(regressors.dtype)
-    return jnp.einsum("mqr,mqs->rs", weighted, regressors)
+    return matmul(_rows(weighted).T, _rows(regressors))
 
 
 def min_eigenvalue(H: Float[Array, "r r"], sweeps: int | None = None) -> Float[Array, ""]:
@@ -87,7 +95,7 @@ def min_eigenvalue(H: Float[Array, "r r"], sweeps: int | None = None) -> Float[A
 
     # unroll=True: straight-line sweeps fuse; a rolled loop costs a dozen kernels per rotation per sweep.
     A = jax.lax.fori_loop(0, sweeps, sweep, 0.5 * (H + H.T), unroll=True)
-    return jnp.min(jnp.diagonal(A))
+    return min_last(jnp.diagonal(A), jnp.inf)
 
 
 def _sigma_min(regressors, mask):
@@ -197,17 +205,29 @@ class HistoryStack(eqx.Module):
         every RK4 stage with the stack held costs $O(r^2)$ per stage instead of $O(mqr)$.
         """
         weight = self.mask[:, None].astype(self.targets.dtype)
-        return self.information(), jnp.einsum("mqr,mq->r", self.regressors, self.targets * weight)
+        return self.information(), matvec(_rows(self.regressors).T, jnp.ravel(self.targets * weight))
 
     def history_term(self, parameters: Float[Array, " r"]) -> Float[Array, " r"]:
         r"""$\sum_i \Phi_i^T\hat\varepsilon_i = H\hat\theta - b$, with the *current* estimate."""
         H, b = self.normal_equations()
-        return H @ parameters - b
+        return matvec(H, parameters) - b
 
     def residuals(self, parameters: Float[Array, " r"]) -> Float[Array, "m q"]:
         r"""$\Phi_i\hat\theta - y_i$ for every slot (zero in empty slots), with the *current* estimate."""
-        predicted = jnp.einsum("mqr,r->mq", self.regressors, parameters)
+        predicted = jnp.reshape(matvec(_rows(self.regressors), parameters), self.targets.shape)
         return jnp.where(self.mask[:, None], predicted - self.targets, 0.0)
+
+    def is_novel(self, regressor: Float[Array, "q r"], threshold: Float[Array, ""]) -> Bool[Array, ""]:
+        r"""Steps 1–2 of recording (module docstring): $\lVert\Phi_c\rVert > 10^{-9}$ and the novelty test (5.37).
+
+        `regressor` of shape `(q, r)` (a vector `(r,)` is read as `(1, r)`). Carries no gradient.
+        """
+        regressor = jax.lax.stop_gradient(jnp.reshape(regressor, self.last.shape).astype(self.regressors.dtype))
+        # Sums over the few entries of a point are unrolled (`_linalg`): under vmap a reduction is a kernel of its own.
+        flat, change = jnp.ravel(regressor), jnp.ravel(regressor - jax.lax.stop_gradient(self.last))
+        norm = jnp.sqrt(dot(flat, flat))
+        novelty = dot(change, change) / jnp.maximum(norm, _NORM_GUARD)
+        return (norm > _NORM_GUARD) & (~self.has_last | (novelty >= threshold))
 
     def record(
         self,
@@ -227,9 +247,7 @@ class HistoryStack(eqx.Module):
         regressor = jnp.reshape(regressor, self.last.shape).astype(self.regressors.dtype)
         target = jnp.reshape(target, (self.targets.shape[1],)).astype(self.targets.dtype)
         reg_sg = jax.lax.stop_gradient(regressor)
-        norm = jnp.linalg.norm(reg_sg)
-        novelty = jnp.sum((reg_sg - jax.lax.stop_gradient(self.last)) ** 2) / jnp.maximum(norm, _NORM_GUARD)
-        candidate_ok = jnp.asarray(enabled) & (norm > _NORM_GUARD) & (~self.has_last | (novelty >= threshold))
+        candidate_ok = jnp.asarray(enabled) & self.is_novel(reg_sg, threshold)
 
         full = jnp.all(self.mask)
         slots = jnp.arange(self.capacity)

@@ -5,11 +5,12 @@ magnitudes or noise seeds is a `jax.vmap` over the signal PyTree.
 """
 
 import abc
+from typing import ClassVar
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Float, PRNGKeyArray
+from jaxtyping import Array, Float, PRNGKeyArray, PyTree
 
 from .._misc import as_float
 
@@ -70,11 +71,28 @@ class ConstantReference(AbstractReference):
 
 
 class AbstractDisturbance(eqx.Module):
-    """A disturbance $d(t)$ entering the plant, a pure function of time."""
+    r"""A disturbance $d(t)$ entering the plant, a pure function of time.
+
+    In `simulate`, a deterministic disturbance is evaluated at the solver's stage times. A stochastic one
+    (`held_per_sample = True`: a draw per period, `GaussianNoise`, `BrownianDisturbance`) is drawn once per
+    control sample, at $t_k$, and held over the stages of $[t_k, t_{k+1})$: the last RK4 stage sits at
+    $t_{k+1}$, where a draw read at the stage time would already be the next period's (spec silent, [P]).
+    """
+
+    # Whether `simulate` draws this disturbance once per control sample and holds it over the solver stages.
+    held_per_sample: ClassVar[bool] = False
 
     @abc.abstractmethod
     def __call__(self, t: Float[Array, ""]) -> Float[Array, " d"]:
         """Value at time `t`."""
+
+    def sample_held(self, t: Float[Array, ""]) -> PyTree:
+        """The part held over the period that starts at the sample `t` (None: nothing is held)."""
+        return self(t) if self.held_per_sample else None
+
+    def at_stage(self, t: Float[Array, ""], held: PyTree) -> Float[Array, " d"]:
+        """The value at a solver stage `t`, given `held` = `sample_held(t_k)` of the period's sample."""
+        return held if self.held_per_sample else self(t)
 
 
 class NoDisturbance(AbstractDisturbance):
@@ -136,6 +154,7 @@ class GaussianNoise(AbstractDisturbance):
     key: PRNGKeyArray
     std: Float[Array, " d"] = eqx.field(converter=lambda a: jnp.atleast_1d(as_float(a)))
     period: Float[Array, ""] = eqx.field(converter=as_float)
+    held_per_sample: ClassVar[bool] = True  # as a plant disturbance: drawn at the sample, held over the stages
 
     def __call__(self, t):
         """Noise sample of the period that contains `t`."""
@@ -155,4 +174,17 @@ class SumDisturbance(AbstractDisturbance):
         total = self.terms[0](t)
         for term in self.terms[1:]:
             total = total + term(t)
+        return total
+
+    def sample_held(self, t):
+        """Each term's held part (a deterministic term holds None)."""
+        held = tuple(term.sample_held(t) for term in self.terms)
+        return None if all(h is None for h in held) else held
+
+    def at_stage(self, t, held):
+        """Sum of the terms at a stage: held stochastic terms, deterministic ones at `t` (the order of `__call__`)."""
+        held = (None,) * len(self.terms) if held is None else held
+        total = self.terms[0].at_stage(t, held[0])
+        for term, h in zip(self.terms[1:], held[1:]):
+            total = total + term.at_stage(t, h)
         return total

@@ -61,14 +61,16 @@ class _ClosedLoopField(eqx.Module):
     def __call__(self, t, y, args):
         x_parts, continuous = y
         x = _join_state(x_parts)
-        u, discrete, noise = args
+        u, discrete, noise, held = args
         # The controller's continuous states (filters, adaptive laws) see the measured state too, with the
         # noise of the sample held over the period: one draw per sample, not one per solver stage.
         x_meas = x if noise is None else x + noise
         if self.continuous_control:
             # Continuous-time feedback: the control law is re-evaluated at every solver stage.
             u = self.controller.sample(t, x_meas, continuous, discrete)[0]
-        dx = self.plant.vector_field(t, x, u, self.disturbance(t))
+        # A stochastic disturbance is the draw of the period's sample, held (`AbstractDisturbance`); a deterministic
+        # one is evaluated at the stage time.
+        dx = self.plant.vector_field(t, x, u, self.disturbance.at_stage(t, held))
         dcont = self.controller.rate(t, x_meas, u, continuous, discrete)
         return _split_state(dx, isinstance(x_parts, tuple)), dcont
 
@@ -187,7 +189,8 @@ def simulate(
     updates its discrete states and returns $u_k$, held on $[t_k, t_{k+1})$ (zero-order hold).
     The plant and the controller's continuous states are then integrated jointly over the
     interval by `substeps` fixed steps of the diffrax `solver` (default `diffrax.RK4()`), with
-    the disturbance $d(t)$ evaluated inside the solver's stages.
+    a deterministic disturbance $d(t)$ evaluated at the solver's stage times and a stochastic one
+    (`held_per_sample`, e.g. `GaussianNoise`) drawn once per sample and held over the stages.
 
     The loop is a `jax.lax.scan` (no Python loop over time, static shapes), so `simulate` is
     safe under `jax.jit`, `jax.vmap` and `jax.grad`. Metrics are accumulated at every sample.
@@ -198,7 +201,10 @@ def simulate(
         x0: Initial plant state.
         t_final: Horizon in s (a Python float; the number of steps is static).
         dt: Control period in s.
-        disturbance: $d(t)$ entering the plant; none by default.
+        disturbance: $d(t)$ entering the plant; none by default. A deterministic one is evaluated at the solver's
+            stage times; a stochastic one (`held_per_sample`: `GaussianNoise`, `BrownianDisturbance`) is evaluated
+            once per control sample, at $t_k$, and held over $[t_k, t_{k+1})$ (the last RK4 stage at $t_{k+1}$ would
+            otherwise read the next period's draw); the terms of a `SumDisturbance` each keep their own rule.
         measurement_noise: Added to the state the controller reads; none by default. It is evaluated
             once per control sample, at $t_k$, and the value is held over $[t_k, t_{k+1})$: the
             controller's continuous states (filters, adaptive laws) integrate the measurement of
@@ -288,12 +294,13 @@ def _simulate(plant, controller, x0, disturbance, measurement_noise, solver, num
     acc0 = MetricsAccumulator.zeros(num_outputs, u_shape.shape[0], dtype)
 
     def sample_noise(k):
-        return None if measurement_noise is None else measurement_noise(jnp.asarray(t0 + k * dt, dtype))
+        # The measurement noise and the held part of the disturbance of sample k (t_k), both held over
+        # [t_k, t_{k+1}), solver stages included (see `_ClosedLoopField`).
+        t = jnp.asarray(t0 + k * dt, dtype)
+        return (None if measurement_noise is None else measurement_noise(t)), disturbance.sample_held(t)
 
     def step(carry, k):
-        # `noise`: the measurement noise of this sample (t_k), held over [t_k, t_{k+1}), solver stages
-        # included (see `_ClosedLoopField`).
-        x_parts, continuous, discrete, acc, diverged, noise = carry
+        x_parts, continuous, discrete, acc, diverged, (noise, held) = carry
         x = _join_state(x_parts)
         t = jnp.asarray(t0 + k * dt, dtype)  # a float32 run stays float32
         x_meas = x if noise is None else x + noise
@@ -304,8 +311,8 @@ def _simulate(plant, controller, x0, disturbance, measurement_noise, solver, num
         y = (x_parts, continuous)
         for j in range(substeps):  # static, small: unrolled
             ta, tb = t + j * h, t + (j + 1) * h
-            state = solver.init(term, ta, tb, y, (u, discrete, noise))
-            y, _, _, _, _ = solver.step(term, ta, tb, y, (u, discrete, noise), state, made_jump=True)
+            state = solver.init(term, ta, tb, y, (u, discrete, noise, held))
+            y, _, _, _, _ = solver.step(term, ta, tb, y, (u, discrete, noise, held), state, made_jump=True)
         x_parts_new, continuous_new = y
         # The state's test reads its components (no stacked copy); the controller's continuous states
         # need only be finite.
@@ -318,7 +325,7 @@ def _simulate(plant, controller, x0, disturbance, measurement_noise, solver, num
         x_parts_new = jax.tree_util.tree_map(keep, x_parts_new, x_parts)
         continuous_new = jax.tree_util.tree_map(keep, continuous_new, continuous)
         record = (t, x, u, diag, continuous, discrete)
-        # The next sample's noise is drawn here and carried: a carried value is computed once, whereas a draw
+        # The next sample's noise (and held disturbance) is drawn here and carried: a carried value is computed once, whereas a draw
         # used where it is drawn is recomputed by XLA inside every fusion that reads it (5 copies of a normal's
         # inverse-erf polynomial per step, measured: 3x the noise-free step).
         return (x_parts_new, continuous_new, discrete, acc, diverged_new, sample_noise(k + 1)), record

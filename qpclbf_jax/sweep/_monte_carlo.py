@@ -3,6 +3,7 @@
 import math
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
+from typing import ClassVar
 
 import diffrax
 import equinox as eqx
@@ -163,6 +164,7 @@ class BrownianDisturbance(AbstractDisturbance):
     brownian: diffrax.VirtualBrownianTree
     std: Float[Array, " d"] = eqx.field(converter=lambda a: jnp.atleast_1d(as_float(a)))
     period: Float[Array, ""] = eqx.field(converter=as_float)
+    held_per_sample: ClassVar[bool] = True  # drawn at the sample, held over the solver stages (`AbstractDisturbance`)
 
     @classmethod
     def build(cls, key: PRNGKeyArray, std, *, t0: float, t1: float, period: float) -> "BrownianDisturbance":
