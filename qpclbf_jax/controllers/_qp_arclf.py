@@ -185,7 +185,7 @@ class QPARCLF(AbstractController):
         discrete, stack, smoothing = self._record(discrete, t, x)
         xi, y_d_ddot = tracking_error_state(self.reference, t, x)
         phi = self.model.regressor(x)
-        v_ad = dot(theta_hat, phi)
+        v_ad = jnp.dot(theta_hat, phi)  # not `_linalg.dot`: measured slower here (see `HistoryStack.history_term`)
         u, v_opt, rho, status, V = outer_layer(
             self.clf, self.robust_gain, self.slack_weight, self.u_max, self.b0, xi, y_d_ddot, v_ad
         )

@@ -37,7 +37,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
-from .._linalg import dot, matmul, matvec, min_last
+from .._linalg import matmul, matvec, min_last
 
 _NORM_GUARD = 1e-9
 
@@ -210,7 +210,10 @@ class HistoryStack(eqx.Module):
     def history_term(self, parameters: Float[Array, " r"]) -> Float[Array, " r"]:
         r"""$\sum_i \Phi_i^T\hat\varepsilon_i = H\hat\theta - b$, with the *current* estimate."""
         H, b = self.normal_equations()
-        return matvec(H, parameters) - b
+        # A matrix-vector product at every solver stage: left to XLA's dot. Unrolled (`_linalg.matvec`) it made the
+        # vmapped QP-ARCLF Monte Carlo member 1.29x slower (CPU time, interleaved, one pinned core), where the
+        # once-per-sample sums over the stack above, unrolled, cost nothing.
+        return H @ parameters - b
 
     def residuals(self, parameters: Float[Array, " r"]) -> Float[Array, "m q"]:
         r"""$\Phi_i\hat\theta - y_i$ for every slot (zero in empty slots), with the *current* estimate."""
@@ -223,10 +226,9 @@ class HistoryStack(eqx.Module):
         `regressor` of shape `(q, r)` (a vector `(r,)` is read as `(1, r)`). Carries no gradient.
         """
         regressor = jax.lax.stop_gradient(jnp.reshape(regressor, self.last.shape).astype(self.regressors.dtype))
-        # Sums over the few entries of a point are unrolled (`_linalg`): under vmap a reduction is a kernel of its own.
         flat, change = jnp.ravel(regressor), jnp.ravel(regressor - jax.lax.stop_gradient(self.last))
-        norm = jnp.sqrt(dot(flat, flat))
-        novelty = dot(change, change) / jnp.maximum(norm, _NORM_GUARD)
+        norm = jnp.sqrt(jnp.sum(flat * flat))
+        novelty = jnp.sum(change * change) / jnp.maximum(norm, _NORM_GUARD)
         return (norm > _NORM_GUARD) & (~self.has_last | (novelty >= threshold))
 
     def record(
