@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from qpclbf_jax._linalg import any_last, dot, matvec, max_last, min_last, quadratic_form
+from qpclbf_jax._linalg import any_last, dot, matmul, matvec, max_last, min_last, quadratic_form
 from qpclbf_jax.plants import InvertedPendulum
 from qpclbf_jax.sim import simulate
 
@@ -22,6 +22,9 @@ def test_small_products_match_jnp(n):
     A, P = rng.normal(size=(3, n)), rng.normal(size=(n, n))
     np.testing.assert_allclose(dot(a, b), a @ b, rtol=1e-14, atol=1e-15)
     np.testing.assert_allclose(matvec(A, b), A @ b, rtol=1e-14, atol=1e-15)
+    M = rng.normal(size=(n, 4))
+    np.testing.assert_allclose(matmul(A, M), A @ M, rtol=1e-14, atol=1e-15)
+    np.testing.assert_allclose(matmul(M.T, A.T), M.T @ A.T, rtol=1e-14, atol=1e-15)  # a transposed operand
     np.testing.assert_allclose(quadratic_form(P, a), a @ P @ a, rtol=1e-13, atol=1e-15)
     # Under vmap over the vector (the closed loop's case: one state per member, shared gains).
     X = rng.normal(size=(5, n))
@@ -48,6 +51,8 @@ def test_small_products_name_the_bad_shape():
         quadratic_form(jnp.eye(2), jnp.ones(3))
     with pytest.raises(ValueError, match="matvec: `A`"):
         matvec(jnp.ones((2, 3)), jnp.ones(2))
+    with pytest.raises(ValueError, match="matmul: `A`"):
+        matmul(jnp.ones((2, 3)), jnp.ones((2, 3)))
     with pytest.raises(ValueError, match="dot: `a`"):
         dot(jnp.ones(2), jnp.ones(3))
 
