@@ -8,7 +8,7 @@ elementwise operations that XLA fuses with their neighbours. Larger systems keep
 The same holds for products: under `vmap`, `theta @ phi(x)` or `xi @ P @ xi` with an unbatched
 `theta`/`P` is an XLA `dot` over the batch. A dot is its own kernel (it fuses with nothing), wants its
 batched operand laid out as `(n, batch)` (so the state is transposed into a fresh buffer first) and
-is a full pass over the batch, once per solver stage. `dot`, `matvec` and `quadratic_form` write a
+is a full pass over the batch, once per solver stage. `dot`, `matvec`, `matmul` and `quadratic_form` write a
 product of static length <= `UNROLL_MAX` as an unrolled sum of elementwise products instead, which
 fuses with the code around it. Longer products keep `jnp`'s dot.
 """
