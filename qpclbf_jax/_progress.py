@@ -14,6 +14,8 @@ import sys
 import time
 from collections.abc import Callable
 
+from ._interrupt import raise_if_interrupted
+
 # Streams with a bar drawn in place and not yet ended by a newline (shared by every `Progress` on that stream).
 _OPEN_BARS: set[int] = set()
 
@@ -58,6 +60,7 @@ class Progress:
 
     def __call__(self, message: str):
         """Print `message` with the elapsed time (on a terminal, over an open bar, which the next update redraws)."""
+        raise_if_interrupted()  # a checkpoint: a Ctrl-C swallowed by compiled code stops the run here (`_interrupt`)
         if self.enabled:
             if id(self.stream) in _OPEN_BARS:
                 self.stream.write("\r\033[K")
@@ -81,6 +84,7 @@ class Progress:
         start = [time.perf_counter(), False]
 
         def update(done: int, total: int, extra: str = ""):
+            raise_if_interrupted()
             if not start[1]:
                 start[1] = True
                 if done == 0:

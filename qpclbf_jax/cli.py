@@ -17,6 +17,8 @@ import shlex
 import sys
 import traceback
 
+from ._interrupt import sigint_latched
+
 _FORCE_HELP = "overwrite a result of the same name already in --out (without it an existing result is never overwritten)"
 
 
@@ -119,7 +121,8 @@ def main(argv=None) -> int:
         return exit_.code if isinstance(exit_.code, int) else 2
     args.command_line = shlex.join(["qpclbf", *argv])  # recorded in the manifests
     try:
-        return _dispatch(args)
+        with sigint_latched():  # Ctrl-C stops the run even where compiled code swallows the first KeyboardInterrupt
+            return _dispatch(args)
     except BrokenPipeError:  # `qpclbf list | head`: the reader left; not an error
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0

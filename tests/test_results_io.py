@@ -228,3 +228,25 @@ def test_sweeps_under_an_outer_transformation_stay_in_graph():
     assert float(jax.grad(lambda s: fn(s).sum())(1.0)) == 3.0
     mc = lambda s: monte_carlo(lambda k: s * jax.random.normal(k), jax.random.PRNGKey(0), 5, chunk_size=2).outputs.sum()
     np.testing.assert_allclose(jax.grad(mc)(1.0), mc(1.0), rtol=1e-12)
+
+
+def test_a_swallowed_ctrl_c_still_stops_the_run_at_the_next_checkpoint(tmp_path):
+    # XLA compiling a large program can receive the KeyboardInterrupt of a SIGINT and clear it; the run then went on
+    # and was committed as complete. The latch re-raises at the next progress message and before the commit.
+    from qpclbf_jax._interrupt import sigint_latched
+    from qpclbf_jax._progress import Progress
+
+    progress = Progress(enabled=False)
+    with sigint_latched():
+        with pytest.raises(KeyboardInterrupt), result_run(tmp_path, "demo", files=["demo.json"]) as staging:
+            try:  # what a C extension that swallows the interrupt does
+                os.kill(os.getpid(), signal.SIGINT)
+                time.sleep(0.1)
+            except KeyboardInterrupt:
+                pass
+            (staging / "demo.json").write_text("{}")  # the run goes on ...
+            progress("next variant")  # ... to its next checkpoint
+    assert read_manifest(tmp_path)["results"]["demo"]["status"] == "interrupted"
+    assert not (tmp_path / "demo.json").exists()
+    with sigint_latched():  # the latch starts clear: an earlier interrupt does not stop the next run
+        progress("a new run")

@@ -27,6 +27,8 @@ import tempfile
 import threading
 from pathlib import Path
 
+from .._interrupt import raise_if_interrupted
+
 MANIFEST = "manifest.json"
 _UMASK = os.umask(0o022)
 os.umask(_UMASK)
@@ -188,6 +190,7 @@ def result_run(out_dir, name: str, *, files=(), force: bool = False, command: st
     staging.mkdir()
     try:
         yield staging
+        raise_if_interrupted()  # a Ctrl-C that compiled code swallowed during the run: never commit it as complete
         with _sigint_ignored():
             written = []
             for path in sorted(p for p in staging.rglob("*") if p.is_file()):

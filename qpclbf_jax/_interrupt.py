@@ -1,0 +1,41 @@
+"""A Ctrl-C latch for long runs: an interrupt that compiled code swallows is still honoured at the next checkpoint.
+
+Python raises `KeyboardInterrupt` from its SIGINT handler the next time the main thread runs bytecode. A C++ extension
+that polls for signals while it works (XLA compiling a large program does) can receive that exception and clear it,
+so the run went on to completion and was committed as `complete` although the user had pressed Ctrl-C (seen under
+load in `tests/test_results_io.py`). `sigint_latched()` installs a handler that both raises (the usual, immediate
+interrupt) and sets a latch; `raise_if_interrupted()` re-raises at the library's checkpoints — every progress message
+and chunk update, and before a result is committed — so a swallowed interrupt stops the run there.
+"""
+
+import contextlib
+import signal
+import threading
+
+_LATCH = threading.Event()
+
+
+def _handler(signum, frame):
+    _LATCH.set()
+    raise KeyboardInterrupt
+
+
+def raise_if_interrupted() -> None:
+    """Raise `KeyboardInterrupt` if a SIGINT arrived inside `sigint_latched` (whether or not it was swallowed)."""
+    if _LATCH.is_set():
+        raise KeyboardInterrupt
+
+
+@contextlib.contextmanager
+def sigint_latched():
+    """SIGINT raises `KeyboardInterrupt` as usual and is also latched for `raise_if_interrupted` (main thread only)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    _LATCH.clear()
+    old = signal.signal(signal.SIGINT, _handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, old)
+        _LATCH.clear()
