@@ -1,5 +1,7 @@
 """Chapter 3 with more than one actuated coordinate: the hoisting crane (n_a = 2) and its QP-IRCLF run."""
 
+import pytest
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -23,6 +25,7 @@ def test_hoisting_crane_regressor_matches_its_active_rows():
     np.testing.assert_allclose(plant.control_map(q), [1 / (M + m), 1 / (m + mh)], rtol=1e-12)
 
 
+@pytest.mark.slow  # slow: ~30 s; CI's quick reproduction runs the hoisting-crane scenario end to end
 def test_hoisting_crane_qp_irclf_tracks_both_active_coordinates():
     scenario = load_scenario("ch3-hoisting-crane-two-inputs")
     plant, model = build_plant(scenario.plant), build_plant(scenario.model)

@@ -100,6 +100,7 @@ def test_virtual_inputs_and_control_match_jax_pointwise():
     assert active >= 6  # the active branch of the projection (and its derivatives) is exercised
 
 
+@pytest.mark.slow  # slow: ~20 s; the pointwise virtual inputs and control against NumPy stay in the fast suite
 def test_closed_loop_matches_numpy_loop():  # ~10 s on a 2-core CPU, most of it the one compile
     """1 s of a sweep member (Delta = 0.4, scale 1), no noise: errors, torques, states and robust gains.
 

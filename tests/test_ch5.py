@@ -175,6 +175,7 @@ def _case1_cost(params):
     return jnp.mean(traj.diagnostics.tracking_error**2) + 1e-2 * jnp.mean(jnp.sum(err**2, axis=1))
 
 
+@pytest.mark.slow  # slow: ~40 s on 2 cores; gradients against finite differences stay in the fast suite for Ch.2, the tuning loop and the generic CBF gain
 def test_case1_gradient_matches_finite_differences():
     p0 = jnp.array([1.0, 2.0, 1.0])
     grad = jax.jit(jax.grad(_case1_cost))(p0)

@@ -1,5 +1,7 @@
 """The spec's non-adaptive Ch.5 comparator (§9 [P]): the FCL QP-CLBF with its estimate held at the initial guess."""
 
+import pytest
+
 import jax.numpy as jnp
 import numpy as np
 
@@ -9,6 +11,7 @@ from qpclbf_jax.experiments._schema import load_scenario
 from qpclbf_jax.sim import simulate
 
 
+@pytest.mark.slow  # slow: ~22 s; CI's quick reproduction runs the comparator in Cases 1-2
 def test_comparator_variant_builds_and_holds_its_estimate():
     for name in ("ch5-case1-mass-damper", "ch5-case2-mass-damper-barriers"):
         scenario = load_scenario(name)

@@ -73,6 +73,7 @@ CASE1 = dict(reference=SinusoidReference([1.0], [1.0]), model=MassDamper(), clf=
              theta0=theta_from_estimates(jnp.array([1.5, 1.5, 1.5]), jnp.asarray(1.5)), u_max=20.0)
 
 
+@pytest.mark.slow  # slow: ~25 s; the QP-CLF and QP-ARCLF presets stay in the fast suite
 def test_fcl_qp_clbf_preset_reproduces_fclqpclbf_case1():
     tr = _assert_same_run(MassDamper(), FCLQPCLBF(**CASE1), fcl_qp_clbf(**CASE1), jnp.array([0.5]), 2.0)
     assert int(tr.final_controller_state[1].count) >= 2  # the stack records: the FCL term acts

@@ -30,6 +30,7 @@ def _irclf():
                    u_min=-150.0, u_max=150.0, slack_weight=10.0, bound_slack_weight=1.0, dt=1e-3)
 
 
+@pytest.mark.slow  # slow: ~30 s; the projection bound of the same layer stays in the fast suite
 def test_generic_layer_reproduces_the_irclf_gain_path():
     """Along the QP-IRCLF's own closed loop, the layer's K_k equals the IRCLF's (3.34) to round-off.
 

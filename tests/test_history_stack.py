@@ -123,8 +123,9 @@ def test_record_matches_brute_force_replacement(q, r, getkey):
 
 def test_history_term_equals_sum_of_residual_products(getkey):
     stack = HistoryStack.empty(6, (2, 3))
+    record = jax.jit(lambda s, phi, y: s.record(phi, y, 0.0)[0])  # one compile, not thousands of eager op dispatches
     for _ in range(4):
-        stack, _ = stack.record(jax.random.normal(getkey(), (2, 3)), jax.random.normal(getkey(), (2,)), 0.0)
+        stack = record(stack, jax.random.normal(getkey(), (2, 3)), jax.random.normal(getkey(), (2,)))
     theta = jax.random.normal(getkey(), (3,))
     direct = jnp.einsum("mqr,mq->r", stack.regressors, stack.residuals(theta))
     np.testing.assert_allclose(stack.history_term(theta), direct, rtol=1e-12, atol=1e-14)

@@ -6,6 +6,8 @@ driven by them is equal in distribution to one driven by a table of i.i.d. norma
 model) and repeats bit for bit from its seed, and that nothing of the horizon's size is carried per member.
 """
 
+import pytest
+
 import math
 
 import equinox as eqx
@@ -108,6 +110,7 @@ def _noisy_member(key, tabulated=False, t_final=T_FINAL):
             "rmse": traj.metrics.rmse[0], "theta_hat_0": jnp.ravel(theta_hat)[0]}
 
 
+@pytest.mark.slow  # slow: ~30 s; the per-sample hold and the key schedule are checked in the fast tests above
 def test_monte_carlo_with_counter_based_noise_equals_the_tabulated_one_in_distribution():
     # N members each, from independent keys. Two-sample KS at level 1e-3 per statistic, and mean and std within
     # 4 standard errors of their difference (std's standard error from the normal approximation, σ/√(2N)).
