@@ -4,7 +4,9 @@ W1 is the E2.2 baseline QP-CLF surface (K_r = 1.2), W2 the QP-ARCLF surface, bot
 
 - the hand-written JAX loop of W1 (`qpclbf_jax.testing.straight_line_clf_surface`: closed-form QP, RK4, one `lax.scan`,
   one `(cells,)` array per state component), and of W2 (`straight_line_arclf_surface_cost`);
-- Numba `@njit` per-member loops of both (`benchmarks/_numba_ch2.py`), serial and with `prange` over the cells.
+- Numba `@njit` per-member loops of both (`benchmarks/_numba_ch2.py`), serial and with `prange` over the cells;
+- the peer library: cbfpy's CLF-CBF QP (qpax) on W1 with K_r = 0 (`benchmarks/_cbfpy_ch2.py`), 121 cells over a
+  shorter horizon (cbfpy is two orders of magnitude slower), beside the library's QP-CLF with K_r = 0.
 
 Per-core rows run in a separate process pinned to one core with one XLA device (`_timing.run_on_one_core`); every
 anchor is timed in the same process, in interleaved rounds with a rotating order, and each ratio is the median over
@@ -37,6 +39,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 from _timing import add_worker_arguments, pin_to_core, run_on_one_core  # noqa: E402
 
 GAMMA, ROBUST_GAIN, DT = 2.0, 1.2, 1e-3
+CBFPY_SOLVER_TOL = 1e-8
 
 
 def grid(cells_per_axis):
@@ -52,7 +55,7 @@ def batch(cells):
     return np.tile(dth, reps)[:cells], np.tile(db, reps)[:cells]
 
 
-def library_surface(adaptive, t_final):
+def library_surface(adaptive, t_final, robust_gain=ROBUST_GAIN):
     """The library's vmapped surface (RMSEx, RMSu per cell): QP-CLF (W1) or, with `adaptive`, QP-ARCLF (W2)."""
     from qpclbf_jax import jit, simulate
     from qpclbf_jax.certificates import rapid_exponential_clf
@@ -61,7 +64,7 @@ def library_surface(adaptive, t_final):
     from qpclbf_jax.sim import SinusoidReference
 
     common = dict(reference=SinusoidReference(0.5, 1.0), model=InvertedPendulum(), clf=rapid_exponential_clf(jnp.eye(2), GAMMA),
-                  robust_gain=ROBUST_GAIN, slack_weight=100.0, u_max=3.0)
+                  robust_gain=robust_gain, slack_weight=100.0, u_max=3.0)
     ctrl = (QPARCLF(**common, eta_a=1.0, eta_b=1.0, theta0=jnp.array([1.0, -1.0])) if adaptive else QPCLF(**common))
     steps = int(round(t_final / DT))
 
@@ -226,6 +229,46 @@ def w2_section(t_final, rounds, parallel_numba=False, shard=False):
     return section
 
 
+def cbfpy_section(t_final, rounds):
+    """W1 with K_r = 0 against cbfpy (`_cbfpy_ch2`): the library's QP-CLF and cbfpy's CLF-CBF QP in the same loop.
+
+    121 cells over a shorter horizon than the other W1 rows (cbfpy's interior-point QP is two orders of magnitude
+    slower per step); both sides run the same cells and horizon, so the ratio and the agreement are direct.
+    """
+    try:
+        from _cbfpy_ch2 import cbfpy_clf_surface
+    except ImportError as error:  # cbfpy is a benchmark extra; without it the row is left out, and the JSON says why
+        return {"skipped": f"cbfpy not importable: {error}"}
+    import cbfpy
+
+    dth, db = batch(121)
+    args = (jnp.asarray(dth), jnp.asarray(db))
+    lib = library_surface(False, t_final, robust_gain=0.0)
+    peer = cbfpy_clf_surface(t_final, DT, GAMMA, slack_weight=100.0, u_max=3.0, solver_tol=CBFPY_SOLVER_TOL)
+    compiled, compile_s = {}, {}
+    for name, fn, fn_args in (("library", lib, args), ("cbfpy", peer, (1.0 + args[0], 1.0 + args[1]))):
+        start = time.perf_counter()
+        compiled[name] = (fn.lower(*fn_args).compile(), fn_args)
+        compile_s[name] = time.perf_counter() - start
+    fns = {name: (lambda c=c, a=a: c(*a)) for name, (c, a) in compiled.items()}
+    outs = {name: fn() for name, fn in fns.items()}
+    per_round = interleaved(fns, rounds)
+    steps = dth.size * int(round(t_final / DT))
+    return {
+        "cells": int(dth.size), "t_final": t_final, "robust_gain": 0.0, "rounds": per_round,
+        "cbfpy_version": getattr(cbfpy, "__version__", "0.1.0"), "qpax_solver_tol": CBFPY_SOLVER_TOL,
+        "ns_per_cell_step": {k: 1e9 * statistics.median(r[k] for r in per_round) / steps for k in fns},
+        "cbfpy_over_library": summarise_ratio(per_round, "cbfpy", "library"),
+        "cbfpy_over_library_cpu": summarise_ratio(per_round, "cbfpy@cpu", "library@cpu"),
+        "compile_s": compile_s,
+        "max_abs_rmse_diff": agreement(outs["library"][0], outs["cbfpy"][0]),
+        "max_abs_rms_u_diff": agreement(outs["library"][1], outs["cbfpy"][1]),
+        "qp": ("library: QPCLF (2.40), closed form; cbfpy: CLFCBFConfig, relax_qp=False, qpax interior point, the same "
+               "objective through H = b0^2, F = -b0 u_s, clf_relaxation_penalty = l, plus a never-binding speed barrier "
+               "(cbfpy requires one); see benchmarks/_cbfpy_ch2.py"),
+    }
+
+
 def sizes(quick):
     # (cells, horizon): the 12,100-cell run is shorter so that every size costs seconds, not minutes.
     return [(121, 0.5), (1210, 0.2)] if quick else [(121, 30.0), (1210, 5.0), (12100, 1.0)]
@@ -235,7 +278,8 @@ def one_core_worker(quick, out, core):
     pin_to_core(core)
     rounds = 3 if quick else 5
     report = {"w1": [w1_section(c, t, rounds) for c, t in sizes(quick)],
-              "w2": w2_section(0.5 if quick else 30.0, rounds)}
+              "w2": w2_section(0.5 if quick else 30.0, rounds),
+              "w1_cbfpy": cbfpy_section(0.2 if quick else 5.0, rounds)}
     per_step = [s["ns_per_cell_step"]["library"] for s in report["w1"]]
     report["w1_library_cost_growth"] = max(per_step) / min(per_step)
     Path(out).write_text(json.dumps(report, indent=1))
@@ -270,6 +314,10 @@ def main():
                   f"in CPU time), {s['library_over_numba']['median']:.2f}x Numba")
         w2 = one_core["w2"]
         print(f"W2 121 cells x {w2['t_final']:g} s, one core: {w2['library_over_numba']['median']:.2f}x Numba")
+        cb = one_core.get("w1_cbfpy") or {}
+        if "cbfpy_over_library" in cb:
+            print(f"W1 K_r = 0, {cb['cells']} cells x {cb['t_final']:g} s, one core: cbfpy takes {cb['cbfpy_over_library']['median']:.0f}x "
+                  f"the library's time ({cb['cbfpy_over_library_cpu']['median']:.0f}x in CPU time); RMSE agree to {cb['max_abs_rmse_diff']:.1e}")
     if two_core:
         print(f"two cores: W1 library sharded {two_core['w1']['library_over_numba']['median']:.2f}x Numba prange; "
               f"W2 {two_core['w2']['library_over_numba']['median']:.2f}x")
