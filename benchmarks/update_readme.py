@@ -130,7 +130,8 @@ def rows():
                        f"run {r['run_s']:.2f} s (compile {r['compile_s']:.1f} s), {r['sim_steps_per_s'] / 1e6:.2f} M sim-steps/s | "
                        f"{ratio} | {ch4['device']}, {ch4['cpu_count']} cores |")
     known = {"sweep.json", "arclf_surface.json", "ch3_sweep.json", "ch4_sweep.json", "ch5_sweep.json", "qp.json", "qp_quick.json",
-             "tuning.json", "montecarlo.json", "anchors.json", "cbfpy.json"}  # tuning, montecarlo: tuning_rows.py; anchors, cbfpy: below
+             "tuning.json", "montecarlo.json", "anchors.json", "cbfpy.json", "profile_step.json"}
+    # tuning, montecarlo: tuning_rows.py; anchors, cbfpy: below; profile_step: benchmarks/README.md (profile_rows)
     for path in sorted(RESULTS.glob("*.json")):  # benchmarks added later: a generic row from their own fields
         if path.name in known or "quick" in path.stem:
             continue
@@ -197,6 +198,15 @@ def anchor_rows():
         out.append(f"| anchors: QP-ARCLF surface (W2), {w2['cells']} cells × {w2['t_final']:g} s, float64, **one core** | "
                    f"library {ns['library']:.0f} ns per cell-step; Numba `@njit` {ns['numba']:.0f} | library time / Numba "
                    f"{_ratio(w2['library_over_numba'])}{hand} | cpu, core {one['core']} |")
+        cb = one.get("w1_cbfpy") or {}
+        if "cbfpy_over_library" in cb:
+            ns = cb["ns_per_cell_step"]
+            out.append(f"| anchors: peer library, W1 with K_r = 0 vs cbfpy {cb['cbfpy_version']} (its CLF-CBF QP, qpax at tol "
+                       f"{cb['qpax_solver_tol']:g}), {cb['cells']} cells × {cb['t_final']:g} s, float64, **one core** | library "
+                       f"{ns['library']:.0f} ns per cell-step; cbfpy {ns['cbfpy']:,.0f}; RMSEx agree to {cb['max_abs_rmse_diff']:.1e}, "
+                       f"RMSu to {cb['max_abs_rms_u_diff']:.1e} | cbfpy time / library **{cb['cbfpy_over_library']['median']:.0f}×** "
+                       f"({cb['cbfpy_over_library']['min']:.0f}–{cb['cbfpy_over_library']['max']:.0f} by round; in CPU time "
+                       f"{cb['cbfpy_over_library_cpu']['median']:.0f}×) | cpu, core {one['core']} |")
         chain = " → ".join(f"{s['ns_per_cell_step']['library']:.0f}" for s in one["w1"])
         out.append(f"| anchors: W1 cost per cell-step from {one['w1'][0]['cells']:,} to {one['w1'][-1]['cells']:,} cells | "
                    f"{chain} ns | growth "
@@ -211,12 +221,47 @@ def anchor_rows():
     return out
 
 
+PROFILE_START, PROFILE_END = "<!-- PROFILE:START -->", "<!-- PROFILE:END -->"
+_PROFILE_LABELS = {"w1_library": "W1 library", "w1_hand_jax": "W1 hand-written JAX", "w2_library": "W2 library",
+                   "w2_hand_jax": "W2 hand-written JAX"}
+
+
+def profile_rows():
+    """The per-step profile of `profile_step.py` (one iteration of the time loop in the optimised HLO), as a table."""
+    prof = _load("profile_step.json")
+    if not prof:
+        return []
+    out = [f"{prof['cells']} cells, {prof['t_final']:g} s traced, one pinned core, jax {prof['jax']} "
+           "(`python benchmarks/profile_step.py`; counts per iteration of the time loop):", "",
+           "| loop | kernels | fusions | dots (unfused) | copies | concatenates | transposes | custom calls | traced ns per "
+           "cell-step | costliest kernels (share of the traced step) |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for name, c in prof["cases"].items():
+        split = c["time_split"]
+        if "traced_ns_per_cell_step" in split:
+            traced = f"{split['traced_ns_per_cell_step']:.0f}"
+            top = ", ".join(f"`{op}` {share:.0%}" for op, share in list(split["share_by_kernel"].items())[:3])
+        else:
+            traced, top = "—", split.get("unavailable", "—")
+        out.append(f"| {_PROFILE_LABELS.get(name, name)} | {c['kernels_per_step']} | {c['fusions']} | {c['dots']} "
+                   f"({c['dots_unfused']}) | {c['copies']} | {c['concatenates']} | {c['transposes']} | {c['custom_calls']} | "
+                   f"{traced} | {top} |")
+    return out
+
+
+def _fill(path, start, end, lines, required=True):
+    text = path.read_text()
+    if start not in text and required:
+        raise ValueError(f"{path}: no {start} ... {end} markers to fill")
+    if start not in text or not lines:
+        return
+    a, b = text.index(start) + len(start), text.index(end)
+    path.write_text(text[:a] + "\n" + "\n".join(lines) + "\n" + text[b:])
+
+
 def main():
-    readme = ROOT / "README.md"
-    text = readme.read_text()
-    a, b = text.index(START) + len(START), text.index(END)
-    readme.write_text(text[:a] + "\n" + "\n".join(rows()) + "\n" + text[b:])
-    print("\n".join(rows()))
+    _fill(ROOT / "README.md", START, END, rows())
+    _fill(ROOT / "benchmarks" / "README.md", PROFILE_START, PROFILE_END, profile_rows(), required=False)
+    print("\n".join(rows() + [""] + profile_rows()))
 
 
 if __name__ == "__main__":
