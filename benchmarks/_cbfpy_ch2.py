@@ -14,8 +14,8 @@ written in cbfpy's terms (as cbfpy's adaptive-cruise-control CLF-CBF demo shapes
 - gamma(V) = (c3 / gamma) V, the RES-CLF's decay rate; u_min, u_max = -/+ u_max, the library's torque bound.
 
 cbfpy refuses a config without a barrier ("No barrier functions provided"), so it gets one that never binds on
-this surface: a relative-degree-1 speed bound h = 100 - theta_dot^2 (|theta_dot| <= 10 rad/s, where the
-surface's speeds stay below 1.5), with cbfpy's default alpha(h) = h. It adds one constraint row to cbfpy's QP
+this surface: a relative-degree-1 speed bound h = 10^4 - theta_dot^2 (|theta_dot| <= 100 rad/s, where the
+surface's speeds stay below 3.2 over 30 s), with cbfpy's default alpha(h) = h. It adds one constraint row to cbfpy's QP
 (4 rows, 2 variables) and nothing to the answer.
 """
 
@@ -62,7 +62,7 @@ class PendulumTrackingCLF(CLFCBFConfig):
         return jnp.array([-self.b0 * u_s])
 
     def h_1(self, z):
-        return jnp.array([100.0 - z[1] ** 2])
+        return jnp.array([1e4 - z[1] ** 2])
 
 
 def cbfpy_clf_surface(t_final, dt, gamma, slack_weight, u_max, b0=1.0, theta_nom=(1.0, -1.0), amplitude=0.5, omega=1.0,
