@@ -683,10 +683,12 @@ def _solve_35(H, c, A, b, mask):
     return qp.ActiveSetQP().solve(H, c, A, b, mask)
 
 
-# Magnitudes in [1e-3, 3] or exactly 0. Known limit: the rows are not equilibrated, so a row whose norm is tiny
-# against H (hypothesis found 1e-21 and 1e-130) needs multipliers ~ 1/|a_i| and its point can fail the KKT check;
-# the status then says `inaccurate`, never `solved` (pinned by the example below).
+# Entries in [1e-3, 3] or exactly 0; each row (a_i, b_i) then multiplied by 10^e_i, e_i in [-150, 150], so rows are
+# tiny or huge against H (~0.1..30). The rows are equilibrated inside the solve (`EquilibratedRows`), so every such
+# problem is well posed and must come back `solved` with the KKT conditions holding, checked on the unit-scale problem
+# (z and the multipliers 10^{e_i} lam_i, which is what the conditions are for rows a_i / 10^{e_i}).
 _floats = st.one_of(st.just(0.0), st.floats(1e-3, 3.0), st.floats(-3.0, -1e-3))
+_PINNED_A = np.full((5, 3), 1.30788072e-130)  # rows hypothesis found when rows were not equilibrated: then `inaccurate`
 
 
 @settings(
@@ -701,21 +703,19 @@ _floats = st.one_of(st.just(0.0), st.floats(1e-3, 3.0), st.floats(-3.0, -1e-3))
     z0=hnp.arrays(np.float64, (3,), elements=_floats),
     s=hnp.arrays(np.float64, (5,), elements=st.floats(0.0, 3.0)),
     mask=hnp.arrays(np.bool_, (5,)),
+    e=hnp.arrays(np.int64, (5,), elements=st.integers(-150, 150)),
 )
-@example(R=np.zeros((3, 3)), c=np.zeros(3), A=np.full((5, 3), 1.30788072e-130), z0=-np.ones(3), s=np.zeros(5),
-         mask=np.ones(5, bool))  # the badly scaled rows hypothesis found: reported inaccurate, never solved
-def test_kkt_conditions_hold(R, c, A, z0, s, mask):
+@example(R=np.zeros((3, 3)), c=np.zeros(3), A=_PINNED_A, z0=-np.ones(3), s=np.zeros(5), mask=np.ones(5, bool),
+         e=np.zeros(5, np.int64))
+@example(R=np.zeros((3, 3)), c=np.zeros(3), A=np.ones((5, 3)), z0=-np.ones(3), s=np.zeros(5), mask=np.ones(5, bool),
+         e=np.full(5, -21))  # rows ~1e-21, the magnitude of the other badly scaled case found before
+def test_kkt_conditions_hold(R, c, A, z0, s, mask, e):
     H = R.T @ R + 0.1 * np.eye(3)
     b = A @ z0 + s
-    sol = _solve_35(H, c, A, b, mask)
-    z, lam = np.asarray(sol.z), np.asarray(sol.multipliers)
-    row_norms = np.linalg.norm(A, axis=1)[mask]
-    if int(sol.status._value) != SOLVED:
-        # Only the pinned badly scaled example may land here (see `_floats`), and then as `inaccurate`.
-        assert int(sol.status._value) == int(qp.QPStatus.inaccurate._value), int(sol.status._value)
-        assert row_norms[row_norms > 0].min(initial=np.inf) < 1e-6, row_norms
-        assert np.all(np.isfinite(z))
-        return
+    row_scale = 10.0 ** e.astype(float)
+    sol = _solve_35(H, c, A * row_scale[:, None], b * row_scale, mask)
+    assert int(sol.status._value) == SOLVED, int(sol.status._value)
+    z, lam = np.asarray(sol.z), np.asarray(sol.multipliers) * row_scale
     scale = 1 + np.abs(c).max() + np.abs(b).max() + np.abs(A).max() * np.abs(z).max()
     tol = 1e-8 * scale * (1 + np.abs(lam).max())
     res = np.where(mask, A @ z - b, 0.0)
@@ -725,6 +725,30 @@ def test_kkt_conditions_hold(R, c, A, z0, s, mask):
     assert np.abs(lam * res).max() <= tol * (
         1 + np.abs(lam).max()
     )  # complementary slackness
+
+
+@pytest.mark.parametrize("row_norm", [1.30788072e-130, 1e-21, 1e21, 1e150])
+def test_badly_scaled_rows_match_clarabel(row_norm):
+    """Rows of norm `row_norm` against an H of order 1: solved, and equal to Clarabel on the rows rescaled to unit norm.
+
+    The first problem is the one hypothesis found (five equal rows): its multiplier may sit on any of the rows, so the
+    comparison is of z and of A^T lam, the force the rows exert (unique).
+    """
+    rng = np.random.default_rng(3)
+    cases = [(0.1 * np.eye(3), np.zeros(3), np.ones((5, 3)), -3.0 * np.ones(5))]
+    H, c, A, b = random_problems(rng, 1, 3, 5)
+    cases.append((H[0], c[0] - 5 * A[0].sum(0), A[0], b[0]))  # c pushes z into the rows: some are active
+    for H, c, A_unit, b_unit in cases:
+        sigma = row_norm / np.linalg.norm(A_unit, axis=1)
+        sol = _solve_35(H, c, A_unit * sigma[:, None], b_unit * sigma, np.ones(5, bool))
+        assert int(sol.status._value) == SOLVED, int(sol.status._value)
+        z_ref, verified = clarabel_qp(H, c, A_unit, b_unit)
+        if not verified:  # Clarabel's active-set polish is singular on equal rows: the exact enumeration instead
+            z_ref = enumeration_reference(H, c, A_unit, b_unit)
+        lam_unit = np.asarray(sol.multipliers) * sigma
+        np.testing.assert_allclose(np.asarray(sol.z), z_ref, rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(A_unit.T @ lam_unit, -(H @ z_ref + c), rtol=1e-8, atol=1e-8)
+        assert np.abs(lam_unit).max() > 0.05  # rows are active: the multipliers' unscaling is tested
 
 
 # ----------------------------------------------------------------------- compilation & errors

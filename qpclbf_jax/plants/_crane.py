@@ -9,6 +9,7 @@ so the cart row reads $(m+M)\ddot x + ml\cos\theta\,\ddot\theta - ml\sin\theta\,
 $\ddot x = \vartheta(\dot\theta^2\sin\theta - \ddot\theta\cos\theta) + u/(m+M)$ with $\vartheta = ml/(m+M)$ (3.70).
 """
 
+import abc
 from typing import ClassVar
 
 import equinox as eqx
@@ -20,10 +21,49 @@ from .._misc import as_float, as_inexact
 from .._validation import check_greater_than, scale_message
 from ._underactuated import AbstractUnderactuatedPlant
 
-_PARAMETERS = ("cart_mass", "payload_mass", "length")
+class AbstractCrane(AbstractUnderactuatedPlant):
+    r"""What every crane here shares: a cart on a rail, a payload on a rope, one passive swing angle $q_0 = \theta$.
+
+    The cart and payload masses are fields here (so they come first in every crane's field order); a
+    subclass adds its own parameters and `g`, and names in `scaled_fields` those `scaled` multiplies. Every
+    one of those and `g` must be a scalar $> 0$ (`__check_init__`). The potential energy
+    $-mg\ell\cos\theta$ takes the rope length from `rope_length(q)`, a parameter or a coordinate.
+    """
+
+    num_passive: ClassVar[int] = 1
+    # `lost`: the cart (or any active coordinate) more than 2 m off its reference (2.5x the Ch.3 reference
+    # amplitude 0.8 m).
+    lost_bound: ClassVar[float] = 2.0
+    scaled_fields: ClassVar[tuple[str, ...]]
+
+    cart_mass: Float[Array, ""] = eqx.field(converter=as_float, default=10.0)
+    payload_mass: Float[Array, ""] = eqx.field(converter=as_float, default=2.0)
+    g: eqx.AbstractVar[Float[Array, ""]]
+
+    def __check_init__(self):
+        name = type(self).__name__
+        for field in (*self.scaled_fields, "g"):
+            value = getattr(self, field)
+            if jnp.shape(value) != ():
+                raise ValueError(f"{name}.{field} must be a scalar, got shape {jnp.shape(value)}.")
+            if not isinstance(value, jax.core.Tracer) and not float(value) > 0:
+                raise ValueError(f"{name}.{field} must be > 0, got {float(value)}.")
+
+    @abc.abstractmethod
+    def rope_length(self, q: Float[Array, " n"]) -> Float[Array, ""]:
+        r"""The rope length $\ell$ at configuration $q$."""
+
+    def potential_energy(self, q):
+        r"""$-mg\ell\cos\theta$ (the cart moves horizontally)."""
+        return -self.payload_mass * self.g * self.rope_length(q) * jnp.cos(q[0])
+
+    def _scaled(self, factor):
+        f = check_greater_than(f"{type(self).__name__}.scaled", "factor", as_inexact(factor), 0.0, scale_message)
+        return eqx.tree_at(lambda p: tuple(getattr(p, n) for n in self.scaled_fields), self,
+                           tuple(f * getattr(self, n) for n in self.scaled_fields))
 
 
-class OverheadCrane(AbstractUnderactuatedPlant):
+class OverheadCrane(AbstractCrane):
     r"""Overhead crane (3.68), $q = [\theta, x]$, input: force on the cart.
 
     Defaults are the spec §9 #9 proposals (a round-number tabletop rig).
@@ -36,35 +76,23 @@ class OverheadCrane(AbstractUnderactuatedPlant):
     """
 
     num_dof: ClassVar[int] = 2
-    num_passive: ClassVar[int] = 1
     state_dim: ClassVar[int] = 4
     input_dim: ClassVar[int] = 1
     disturbance_dim: ClassVar[int] = 2
-    # `lost`: the cart is more than 2 m off the reference (2.5x the Ch.3 reference amplitude 0.8 m).
-    lost_bound: ClassVar[float] = 2.0
+    scaled_fields: ClassVar[tuple[str, ...]] = ("cart_mass", "payload_mass", "length")
 
-    cart_mass: Float[Array, ""] = eqx.field(converter=as_float, default=10.0)
-    payload_mass: Float[Array, ""] = eqx.field(converter=as_float, default=2.0)
     length: Float[Array, ""] = eqx.field(converter=as_float, default=1.0)
     g: Float[Array, ""] = eqx.field(converter=as_float, default=9.81)
 
-    def __check_init__(self):
-        for name in (*_PARAMETERS, "g"):
-            value = getattr(self, name)
-            if jnp.shape(value) != ():
-                raise ValueError(f"OverheadCrane.{name} must be a scalar, got shape {jnp.shape(value)}.")
-            if not isinstance(value, jax.core.Tracer) and not float(value) > 0:
-                raise ValueError(f"OverheadCrane.{name} must be > 0, got {float(value)}.")
+    def rope_length(self, q):
+        """The fixed rope length $l$."""
+        return self.length
 
     def mass_matrix(self, q):
         r"""(3.68) in the order $[\theta, x]$."""
         m, l = self.payload_mass, self.length
         c = m * l * jnp.cos(q[0])
         return jnp.stack([jnp.stack([m * l**2 + 0 * c, c]), jnp.stack([c, m + self.cart_mass + 0 * c])])
-
-    def potential_energy(self, q):
-        r"""$-mgl\cos\theta$ (the cart moves horizontally)."""
-        return -self.payload_mass * self.g * self.length * jnp.cos(q[0])
 
     def regressor(self, q, qdot, qddot):
         r"""(3.70): $Y = \dot\theta^2\sin\theta - \ddot\theta\cos\theta$."""
@@ -76,15 +104,10 @@ class OverheadCrane(AbstractUnderactuatedPlant):
 
     def scaled(self, factor: Float[ArrayLike, ""]) -> "OverheadCrane":
         """Masses and length multiplied by `factor` (Condition 3's nominal model: `scaled(0.5)`, spec §7.2)."""
-        f = check_greater_than("OverheadCrane.scaled", "factor", as_inexact(factor), 0.0, scale_message)
-        return eqx.tree_at(lambda p: tuple(getattr(p, n) for n in _PARAMETERS), self,
-                           tuple(f * getattr(self, n) for n in _PARAMETERS))
+        return self._scaled(factor)
 
 
-_HOIST_PARAMETERS = ("cart_mass", "payload_mass", "hoist_mass")
-
-
-class HoistingCrane(AbstractUnderactuatedPlant):
+class HoistingCrane(AbstractCrane):
     r"""Overhead crane with a hoist: $q = [\theta, x, \ell]$, one passive swing angle and two inputs ($n_a = 2$).
 
     Not in the thesis: the Chapter 3 example with more than one actuated coordinate (the cart force and the
@@ -110,25 +133,17 @@ class HoistingCrane(AbstractUnderactuatedPlant):
     """
 
     num_dof: ClassVar[int] = 3
-    num_passive: ClassVar[int] = 1
     state_dim: ClassVar[int] = 6
     input_dim: ClassVar[int] = 2
     disturbance_dim: ClassVar[int] = 3
-    # `lost`: an active coordinate more than 2 m off its reference (as `OverheadCrane`).
-    lost_bound: ClassVar[float] = 2.0
+    scaled_fields: ClassVar[tuple[str, ...]] = ("cart_mass", "payload_mass", "hoist_mass")
 
-    cart_mass: Float[Array, ""] = eqx.field(converter=as_float, default=10.0)
-    payload_mass: Float[Array, ""] = eqx.field(converter=as_float, default=2.0)
     hoist_mass: Float[Array, ""] = eqx.field(converter=as_float, default=1.0)
     g: Float[Array, ""] = eqx.field(converter=as_float, default=9.81)
 
-    def __check_init__(self):
-        for name in (*_HOIST_PARAMETERS, "g"):
-            value = getattr(self, name)
-            if jnp.shape(value) != ():
-                raise ValueError(f"HoistingCrane.{name} must be a scalar, got shape {jnp.shape(value)}.")
-            if not isinstance(value, jax.core.Tracer) and not float(value) > 0:
-                raise ValueError(f"HoistingCrane.{name} must be > 0, got {float(value)}.")
+    def rope_length(self, q):
+        r"""The coordinate $\ell = q_2$."""
+        return q[2]
 
     def mass_matrix(self, q):
         r"""$M(q)$ in the order $[\theta, x, \ell]$."""
@@ -137,10 +152,6 @@ class HoistingCrane(AbstractUnderactuatedPlant):
         zero = 0 * s
         return jnp.stack([m * l**2, m * l * c, zero, m * l * c, m + self.cart_mass + zero, m * s,
                           zero, m * s, m + self.hoist_mass + zero]).reshape(3, 3)
-
-    def potential_energy(self, q):
-        r"""$-mg\ell\cos\theta$ (the cart moves horizontally)."""
-        return -self.payload_mass * self.g * q[2] * jnp.cos(q[0])
 
     def regressor(self, q, qdot, qddot):
         r"""$Y = \mathrm{diag}(Y_x, Y_\ell)$ of the two active rows (class docstring)."""
@@ -164,6 +175,4 @@ class HoistingCrane(AbstractUnderactuatedPlant):
 
     def scaled(self, factor: Float[ArrayLike, ""]) -> "HoistingCrane":
         """Every mass multiplied by `factor` (ϑ is a mass ratio: only the input gains B change)."""
-        f = check_greater_than("HoistingCrane.scaled", "factor", as_inexact(factor), 0.0, scale_message)
-        return eqx.tree_at(lambda p: tuple(getattr(p, n) for n in _HOIST_PARAMETERS), self,
-                           tuple(f * getattr(self, n) for n in _HOIST_PARAMETERS))
+        return self._scaled(factor)

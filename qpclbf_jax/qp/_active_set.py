@@ -12,6 +12,7 @@ from .._linalg import backward_sub_t, forward_sub
 from .._misc import as_float
 from ._base import (
     AbstractQPSolver,
+    EquilibratedRows,
     QPSolution,
     QPStatus,
     guard_solution,
@@ -102,7 +103,7 @@ def elastic_newton(
     W: Whitened,
     b: Float[Array, " k"],
     mask: Bool[Array, " k"],
-    w: Float[Array, ""],
+    w: Float[Array, " k"],
     skip: Bool[Array, ""],
     max_iter: int,
     rtol: float,
@@ -110,11 +111,13 @@ def elastic_newton(
 ) -> tuple[Bool[Array, " k"], Bool[Array, ""]]:
     r"""Active set of the elastic relaxation, by a finite Newton method with exact line search.
 
-    The relaxation $\min \tfrac12 z^\top H z + c^\top z + \tfrac{w}{2}\lVert s\rVert^2$ s.t.
+    The relaxation $\min \tfrac12 z^\top H z + c^\top z + \tfrac12\sum_i w_i s_i^2$ s.t.
     $Az - s \le b$ has optimal $s = (Az - b)_+$, i.e. it minimises the strongly convex piecewise
-    quadratic $f(z) = \tfrac12 z^\top H z + c^\top z + \tfrac w2 \lVert (Az-b)_+\rVert^2$. On the piece
-    $S = \{i : (Az - b)_i > 0\}$ the minimiser is the KKT point of $S$ with $D = I/w$ (the solve
-    is the well-conditioned dual $(M_{SS} + I/w)\lambda_S = r_S$, never $H + wA_S^\top A_S$); an
+    quadratic $f(z) = \tfrac12 z^\top H z + c^\top z + \tfrac12\sum_i w_i (Az-b)_{i+}^2$ (per-row
+    weights $w_i$: the equilibrated rows carry $w\,4^{k_i}$, `EquilibratedRows`). On the piece
+    $S = \{i : (Az - b)_i > 0\}$ the minimiser is the KKT point of $S$ with $D = \mathrm{diag}(1/w_i)$
+    (the solve is the well-conditioned dual $(M + D)_{SS}\lambda_S = r_S$, never
+    $H + A_S^\top W A_S$); an
     exact line search along the step to it gives strict descent, and a piece whose own minimiser
     satisfies the KKT conditions ends the loop (Mangasarian's finite Newton method). The loop
     works in $u = L^\top z$, where $Az = V^\top u$.
@@ -133,9 +136,8 @@ def elastic_newton(
     sg = jax.lax.stop_gradient
     V, y, M, r = sg(W.V), sg(W.y), sg(W.M), sg(W.r)
     b, w = sg(b), sg(w)
-    k = M.shape[-1]
-    D = jnp.full((k,), 1 / w)
-    zero = jnp.zeros_like(w)
+    D = 1 / w
+    zero = jnp.zeros_like(w[0])
 
     def newton_point(S):
         lam, _ = ldl_solve(masked_system(M, D, S), jnp.where(S, r, 0), rtol)
@@ -157,7 +159,7 @@ def elastic_newton(
             return (
                 g0
                 + t * hdd
-                + w * jnp.sum(jnp.where(mask, ad * jnp.maximum(az + t * ad, 0), 0))
+                + jnp.sum(jnp.where(mask, w * ad * jnp.maximum(az + t * ad, 0), 0))
             )
 
         has_bp = mask & (ad != 0)
@@ -170,7 +172,7 @@ def elastic_newton(
         right = mask & jnp.where(
             ad > 0, t_lo >= t_bp, jnp.where(ad < 0, t_lo < t_bp, az > 0)
         )
-        slope = hdd + w * jnp.sum(jnp.where(right, ad * ad, 0))
+        slope = hdd + jnp.sum(jnp.where(right, w * ad * ad, 0))
         slope_safe = jnp.where(slope > 0, slope, 1)
         t_star = jnp.where(slope > 0, t_lo - dphi(t_lo) / slope_safe, zero)
         t_star = jnp.maximum(t_star, zero)
@@ -227,6 +229,15 @@ class ActiveSetQP(AbstractQPSolver):
     $|A^\top y| \le \varepsilon^{3/4}|A|^\top y$ componentwise, $b^\top y < -\sqrt\varepsilon\,|b|^\top y$),
     because its dependence test works in the $H^{-1}$ metric, which an ill-conditioned $H$
     distorts; an uncertified infeasibility gives `inaccurate` (with the relaxed point).
+
+    **Row equilibration.** Before step 1 every row is scaled by a power of two,
+    $(a_i, b_i) \to 2^{-k_i}(a_i, b_i)$ with $k_i = \mathrm{round}(\log_2\lVert a_i\rVert)$
+    (`EquilibratedRows`), and the multipliers are scaled back, $\lambda_i = 2^{-k_i}\tilde\lambda_i$.
+    The scaling is exact in floating point, so on rows of moderate norm nothing changes beyond the
+    selection's tie-breaking, while rows tiny or huge against $H$ (1e-150 ... 1e150, fuzzed) are
+    solved like unit rows. The relaxation keeps the user's weight $w$ on the user's rows. Columns
+    and the objective are *not* scaled: an $H$ or $c$ far from unit magnitude still meets the
+    absolute parts ($1 + \ldots$) of the selection's tolerances.
 
     **Statuses you can trust.** `solved` is granted only when the returned point passes the
     scaled KKT check (`scaled_kkt_residual` $\le$ `kkt_rtol`: 3.7e-11 in float64, 2.4e-5 in
@@ -356,10 +367,15 @@ def _solve_exact(
 ) -> QPSolution:
     n, k = H.shape[0], A.shape[0]
     dtype = H.dtype
+    if k == 0:
+        W = Whitened(H, c, A, b)
+        return guard_solution(_solve_unconstrained(W, H, c, dtype), ~finite | ~W.pd)
+    # Everything below works on the equilibrated rows (`EquilibratedRows`): exact powers of two,
+    # undone on the multipliers in `finish`.
+    rows = EquilibratedRows(A, b, mask)
+    A, b = rows.A_s, rows.b_s
     W = Whitened(H, c, A, b)
     invalid = ~finite | ~W.pd
-    if k == 0:
-        return guard_solution(_solve_unconstrained(W, H, c, dtype), invalid)
     w = jnp.asarray(relax_weight, dtype=dtype)
     rtol = pivot_rtol(dtype)
     sg = jax.lax.stop_gradient
@@ -380,22 +396,28 @@ def _solve_exact(
         # documented one-sided derivative (see `ActiveSetQP`), independent of the path taken.
         Vnorm = jnp.sqrt(jnp.maximum(jnp.diagonal(Ms), 0))
         active_exact = active_exact & ~weak_rows(lam_gi, Vnorm, sg(W.y), active_exact, dtype)
+        # On the scaled rows with the scaled certificate: both tests are invariant to a positive
+        # scaling of the rows (and of y with them), and these are the data the vector was built on.
         certified = farkas_certified(A, b, mask, cert, *certificate_rtols(dtype))
     active_relax, converged = elastic_newton(
-        W, b, mask, w, feasible | invalid, max_relax_iter, rtol, tol
+        W, b, mask, rows.relax_weights(w), feasible | invalid, max_relax_iter, rtol, tol
     )
     sol = finish(
-        W, H, c, A, b, mask, w, feasible, active_exact, active_relax, converged, certified,
+        W, H, c, rows, mask, w, feasible, active_exact, active_relax, converged, certified,
         exact_converged, rtol,
     )
     return guard_solution(sol, invalid)
 
 
 def finish(
-    W, H, c, A, b, mask, w, feasible, active_exact, active_relax, relax_converged, certified,
+    W, H, c, rows, mask, w, feasible, active_exact, active_relax, relax_converged, certified,
     exact_converged, rtol,
 ) -> QPSolution:
     r"""The one differentiable KKT solve on the selected set, its check, and the `QPSolution`.
+
+    `W` is built on the equilibrated rows `rows.A_s`, `rows.b_s` (`EquilibratedRows`); the solve
+    and its refinement run there, the multipliers are unscaled, and the check and `violation`
+    are on the user's rows `rows.A`, `rows.b`.
 
     On the exact branch the point is granted `solved` only when `scaled_kkt_residual` is at most
     `kkt_rtol`; otherwise one step of iterative refinement on the same factors is taken (kept
@@ -405,14 +427,22 @@ def finish(
     branch the status is `relaxed` when the relaxation converged and the infeasibility is
     `certified`, else `max_iter` / `inaccurate`.
     """
+    A, b = rows.A, rows.b
     k = A.shape[0]
     dtype = w.dtype
     active = jax.lax.stop_gradient(jnp.where(feasible, active_exact, active_relax))
-    # D = I/w only for the relaxation; `where` (not a product) keeps d/dw exactly 0 when feasible.
-    D = jnp.where(feasible, jnp.zeros((k,), dtype), jnp.broadcast_to(1 / w, (k,)))
+    # D only for the relaxation; `where` (not a product) keeps d/dw exactly 0 when feasible.
+    D = jnp.where(feasible, jnp.zeros((k,), dtype), rows.relax_diag(w))
     system = ActiveSystem(W, active, D, rtol)
     z0, lam0 = system.solve()
-    z1, lam1 = system.refine(H, c, A, b, z0, lam0)
+    z1, lam1 = system.refine(H, c, rows.A_s, rows.b_s, z0, lam0)
+    lam0, lam1 = rows.multipliers(lam0), rows.multipliers(lam1)
+    # The check that grants `solved` is on the user's data (original rows, unscaled multipliers):
+    # the status must certify the user's problem. `scaled_kkt_residual` is invariant to a positive
+    # scaling of a row with its multiplier, and a power of two is exact, so wherever the scaling
+    # itself was exact this is bit for bit the residual of the scaled problem; where it was not (a
+    # multiplier 2^{-k} lam_s that overflows, a b_i 2^{-k_i} that went subnormal), the user's data
+    # are what must pass.
     res0 = scaled_kkt_residual(H, c, A, b, mask, z0, lam0)
     res1 = scaled_kkt_residual(H, c, A, b, mask, z1, lam1)
     tol = kkt_rtol(dtype)

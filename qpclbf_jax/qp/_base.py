@@ -13,9 +13,12 @@ import abc
 import functools
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float
+
+from .._linalg import max_last
 
 
 class QPStatus(eqx.Enumeration):
@@ -208,3 +211,85 @@ def violation_of(A, b, mask, z) -> Float[Array, ""]:
     r"""$\max(0, \max_{i \in \text{mask}} (A z - b)_i)$."""
     res = jnp.where(mask, A @ z - b, 0)
     return jnp.maximum(jnp.max(res, initial=0), 0)
+
+
+def power_of_two(e: Array, dtype) -> Array:
+    r"""$2^{e}$ for an integer array $e$, built from its bits (exact; `e` must lie in the normal range of `dtype`).
+
+    `jnp.exp2` is not exact on integers (it rounds through `exp`), and `jnp.ldexp` is a dozen
+    operations; the exponent field written directly is one shift and one bitcast.
+    """
+    info = jnp.finfo(dtype)
+    bits, mant = (jnp.int64, 52) if info.bits == 64 else (jnp.int32, 23)
+    bias = info.maxexp - 1
+    return jax.lax.bitcast_convert_type((e.astype(bits) + bias) << mant, dtype)
+
+
+class EquilibratedRows:
+    r"""The rows scaled by powers of two: $\tilde a_i = 2^{-k_i} a_i$, $\tilde b_i = 2^{-k_i} b_i$, $k_i = \mathrm{round}(\log_2 \lVert a_i\rVert)$.
+
+    The solvers' internal tolerances (the dual method's row scale $1 + |b_i| + \ldots$, the
+    residual scale $1 + \max|r|$) and the conditioning of $M = AH^{-1}A^\top$ are not invariant
+    to the scale of a row, so a well-posed problem whose rows are tiny or huge against $H$ came
+    back `inaccurate`. The solve therefore works on rows of norm in $[2^{-1/2}, 2^{1/2})$ and
+    returns $\lambda_i = 2^{-k_i}\tilde\lambda_i$. A power of two changes only the exponent, so the
+    scaled data, every product $\tilde a_{ij}\tilde\lambda_i = a_{ij}\lambda_i$ and the unrolled
+    factorisations of $\tilde M = D M D$ are exact images of the unscaled ones (no new rounding):
+    on well-scaled problems the point, the active set and the multipliers are those of the
+    unscaled solve, to the last bit unless the selection breaks a tie differently.
+
+    The factors are constants of the differentiation (`stop_gradient`): the solution map does not
+    depend on them, so its derivative with them held fixed is the exact derivative.
+
+    $k_i = 0$ for masked and zero rows. The exponents are clipped so that $2^{\pm k_i}$ stays a
+    normal number and so that $|\tilde b_i|$ cannot overflow (a row with $|b_i|/\lVert a_i\rVert$
+    beyond the dtype's range is scaled less). The relaxation keeps the user's weights: the penalty
+    $\tfrac w2 (a_i z - b_i)_+^2$ is $\tfrac{w 4^{k_i}}2 (\tilde a_i z - \tilde b_i)_+^2$, so the
+    scaled solve uses the per-row weights `relax_weights(w)` $= w\,4^{k_i}$ (exponents capped at
+    $\pm\tfrac34$ of the dtype's range, i.e. exact for rows of norm within $2^{\pm 384}$ in float64 and
+    $2^{\pm 48}$ in float32; beyond that the relaxation of an *infeasible* problem weighs those
+    rows less or more than `relax_weight`, and only then).
+
+    A plain container built and consumed inside one trace, like `Whitened`.
+    """
+
+    def __init__(self, A: Float[Array, "k n"], b: Float[Array, " k"], mask: Bool[Array, " k"]):
+        sg = jax.lax.stop_gradient
+        dtype = A.dtype
+        info = jnp.finfo(dtype)
+        self.A, self.b = A, b
+        A0, b0 = sg(A), sg(b)
+        # The norm from rows brought to a maximum entry in [0.5, 1) first, so it cannot overflow or
+        # underflow; round(log2 |a|) from the exponent and mantissa of that norm (bit operations).
+        # (Elementwise chains, not reductions: see `qpclbf_jax._linalg.max_last`.)
+        amax = max_last(jnp.abs(A0), 0)
+        scaled = mask & (amax > 0) & jnp.isfinite(amax)
+        lo, hi = 1 - info.maxexp, -info.minexp  # 2^{-e} is a normal number for e in [lo, hi]
+        _, e_max = jnp.frexp(jnp.where(scaled, amax, 1))
+        e_max = jnp.clip(e_max, lo, hi)
+        An = A0 * power_of_two(-e_max, dtype)[:, None]
+        sq = functools.reduce(jnp.add, [An[:, j] * An[:, j] for j in range(A.shape[1])])
+        m, e = jnp.frexp(jnp.sqrt(sq))
+        k = e_max + e - (m < jnp.sqrt(jnp.asarray(0.5, dtype))).astype(e.dtype)
+        # |b_i| 2^{-k_i} below 2^{maxexp-2}: never an overflow made by the scaling itself.
+        _, e_b = jnp.frexp(jnp.where(scaled, jnp.abs(b0), 0))
+        k = jnp.maximum(k, e_b - (info.maxexp - 2))
+        k = jnp.where(scaled, jnp.clip(k, lo, hi), 0)
+        self.k = k
+        self.f = power_of_two(-k, dtype)  # 2^{-k_i}
+        self.A_s = A * self.f[:, None]
+        self.b_s = b * self.f
+        cap = (3 * (info.maxexp - 1)) // 4
+        self._k2 = jnp.clip(2 * k, -cap, cap)
+
+    def multipliers(self, lam_s: Float[Array, " k"]) -> Float[Array, " k"]:
+        r"""The user's multipliers $\lambda_i = 2^{-k_i}\tilde\lambda_i$ (so $A^\top\lambda = \tilde A^\top\tilde\lambda$)."""
+        return lam_s * self.f
+
+    def relax_weights(self, w: Float[Array, ""]) -> Float[Array, " k"]:
+        r"""Per-row relaxation weights of the scaled rows, $w\,4^{k_i}$ (see the class)."""
+        return w * power_of_two(self._k2, self.A.dtype)
+
+    def relax_diag(self, w: Float[Array, ""]) -> Float[Array, " k"]:
+        r"""$D_i = 1/(w\,4^{k_i})$, the diagonal the relaxation adds to $\tilde M$."""
+        return power_of_two(-self._k2, self.A.dtype) / w

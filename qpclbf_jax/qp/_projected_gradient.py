@@ -7,7 +7,7 @@ from jaxtyping import Array, Bool, Float
 
 from .._misc import as_float
 from ._active_set import _solve_unconstrained, elastic_newton, finish
-from ._base import AbstractQPSolver, QPSolution, guard_solution, prepare_problem
+from ._base import AbstractQPSolver, EquilibratedRows, QPSolution, guard_solution, prepare_problem
 from ._kkt import (
     ActiveSystem,
     Whitened,
@@ -91,10 +91,14 @@ class ProjectedGradientQP(AbstractQPSolver):
         H, c, A, b, mask, finite = prepare_problem(H, c, A, b, row_mask)
         dtype = H.dtype
         k = A.shape[0]
+        if k == 0:
+            W = Whitened(H, c, A, b)
+            return guard_solution(_solve_unconstrained(W, H, c, dtype), ~finite | ~W.pd)
+        # The iteration, polish and relaxation run on the equilibrated rows, as in `ActiveSetQP`.
+        rows = EquilibratedRows(A, b, mask)
+        A, b = rows.A_s, rows.b_s
         W = Whitened(H, c, A, b)
         invalid = ~finite | ~W.pd
-        if k == 0:
-            return guard_solution(_solve_unconstrained(W, H, c, dtype), invalid)
         w = jnp.asarray(self.relax_weight, dtype=dtype)
         rtol = pivot_rtol(dtype)
         sg = jax.lax.stop_gradient
@@ -112,10 +116,11 @@ class ProjectedGradientQP(AbstractQPSolver):
         z0, lam0 = polish.solve()
         z1, lam1 = polish.refine(H, c, A, b, z0, lam0)
         kkt_tol = kkt_rtol(dtype)
+        # On the user's rows with unscaled multipliers, as in `finish`.
         passed = (
             jnp.minimum(
-                scaled_kkt_residual(H, c, A, b, mask, z0, lam0),
-                scaled_kkt_residual(H, c, A, b, mask, z1, lam1),
+                scaled_kkt_residual(H, c, rows.A, rows.b, mask, z0, rows.multipliers(lam0)),
+                scaled_kkt_residual(H, c, rows.A, rows.b, mask, z1, rows.multipliers(lam1)),
             )
             <= kkt_tol
         )
@@ -134,12 +139,12 @@ class ProjectedGradientQP(AbstractQPSolver):
             & farkas_certified(A, b, mask, delta, self.infeas_tol, self.infeas_tol)
         )
         active_relax, converged = elastic_newton(
-            W, b, mask, w, ~infeasible, self.max_relax_iter, rtol, tol
+            W, b, mask, rows.relax_weights(w), ~infeasible, self.max_relax_iter, rtol, tol
         )
         # exact_converged=False: a polished point that fails the check is `max_iter` (the budget
         # did not identify the active set).
         sol = finish(
-            W, H, c, A, b, mask, w, ~infeasible, active, active_relax, converged,
+            W, H, c, rows, mask, w, ~infeasible, active, active_relax, converged,
             jnp.array(True), jnp.array(False), rtol,
         )
         return guard_solution(sol, invalid)
