@@ -127,6 +127,7 @@ def test_theorem3_claims_untested_without_rank():
 
 
 # --------------------------------------------------------------------------------------------- Theorem 4, Remark 18
+@pytest.mark.slow  # ~25 s on 2 cores (one closed-loop compile); the Theorem 4 and Remark 18 claim tests below stay fast
 def test_acceleration_oracle_gives_the_plants_qddot_consistent_with_the_true_upsilon():
     """The oracle's q̈ (left limit, input u_{k-1}) makes a recorded point exact: Ψ(q, q̇, q̈, u) Υ = q̈_a − B0 u to round-off,
     with Υ = [ϑ_true; B_true − B0] of a model 40 % off (the regressor is built apart from the equations of motion)."""
