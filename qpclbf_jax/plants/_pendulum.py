@@ -8,7 +8,6 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
-from .._linalg import dot
 from .._misc import as_float, as_inexact
 from .._validation import check_greater_than, uncertainty_message
 from ._base import AbstractSecondOrderPlant
@@ -63,7 +62,11 @@ class InvertedPendulum(AbstractSecondOrderPlant):
 
     def drift(self, x):
         r"""$f(x) = \theta^T\Phi(x)$."""
-        return dot(self.theta, self.regressor(x))  # unrolled: under vmap a dot would not fuse
+        # XLA's dot, not `_linalg.dot`: unrolled, this one product made the vmapped closed loop slower
+        # (QP-ARCLF Monte Carlo member 1.8x, W1 QP-CLF surface 1.2-1.3x; CPU time, interleaved, pinned),
+        # the opposite of the CLF's products. The scope names it for the step's no-dot test.
+        with jax.named_scope("pendulum_drift_dot"):
+            return jnp.dot(self.theta, self.regressor(x))
 
     def input_gain(self, x):
         """The constant control coefficient $b$."""
