@@ -11,6 +11,10 @@ batched operand laid out as `(n, batch)` (so the state is transposed into a fres
 is a full pass over the batch, once per solver stage. `dot`, `matvec`, `matmul` and `quadratic_form` write a
 product of static length <= `UNROLL_MAX` as an unrolled sum of elementwise products instead, which
 fuses with the code around it. Longer products keep `jnp`'s dot.
+
+Unrolling is a measured choice per call site, not a rule: the inverted pendulum's drift $\theta^\top\Phi(x)$ stays an
+XLA dot (`plants/_pendulum.py`), because unrolled it made the vmapped QP-ARCLF Monte Carlo member 1.8x slower while
+the dot version also made the W1 surface faster (CPU time, pinned, interleaved rounds).
 """
 
 import functools
