@@ -1,4 +1,4 @@
-"""Straight-line products and solves for the few-by-few systems inside the closed loop.
+r"""Straight-line products and solves for the few-by-few systems inside the closed loop.
 
 Under `vmap` on CPU, `jnp.linalg.solve` of a 3 x 3 system is a batched LAPACK call (an LU
 factorisation and two triangular solves, each a separate library call with its own overhead) at
