@@ -920,6 +920,37 @@ def test_scaled_kkt_residual_flags_each_condition():
                                          jnp.asarray(lam / e))) - res(z + [1e-6, 0], lam)) < 1e-12
 
 
+def test_closed_form_scalar_residual_equals_matrix_form():
+    # The closed form's status check is `scaled_kkt_residual` written out in scalars (it fuses under vmap):
+    # it must equal the matrix form on arbitrary points, not only at solutions (where both are ~0): the
+    # closed form's solutions moved by relative amounts from 1e-14 to 10, arbitrary multipliers, absent rows
+    # (infinite ends), magnitudes from 1e-8 to 1e8.
+    from qpclbf_jax.qp._closed_form import _standard_form_residual, _standard_form_residual_matrix
+
+    rng = np.random.default_rng(7)
+    n = 4000
+    scale = lambda: 10.0 ** rng.uniform(-8, 8, n)
+    psi0, psi1 = (rng.normal(size=n) * scale() for _ in range(2))
+    l = scale()
+    lo = -np.abs(rng.normal(size=n)) * scale()
+    up = lo + np.abs(rng.normal(size=n)) * scale()
+    lo[rng.random(n) < 0.2], up[rng.random(n) < 0.2] = -np.inf, np.inf
+    sol = jax.jit(jax.vmap(qp.solve_scalar_slack_qp))(psi0, psi1, l, lo, up)
+    assert int(np.sum(np.asarray(sol.status._value) == SOLVED)) > 0.9 * n
+    move = lambda a: a * (1 + rng.normal(size=a.shape) * 10.0 ** rng.uniform(-14, 1, a.shape))
+    z, lam = move(np.asarray(sol.z)), move(np.asarray(sol.multipliers))
+    lam[rng.random((n, 3)) < 0.1] *= -1
+    psi0[rng.random(n) < 0.05] = np.inf  # an absent CLF row (never from a valid input: exercises the mask)
+    scalar = jax.jit(_standard_form_residual)(psi0, psi1, l, lo, up, z[:, 0], z[:, 1], lam[:, 0], lam[:, 1], lam[:, 2])
+    matrix = jax.jit(jax.vmap(_standard_form_residual_matrix))(psi0, psi1, l, lo, up, z, lam)
+    scalar, matrix = np.asarray(scalar), np.asarray(matrix)
+    assert np.all(np.isfinite(scalar))
+    # The draw exercises residuals on both sides of the tolerance that grants `solved`.
+    assert (matrix > 1e-6).mean() > 0.2 and (matrix < 1e-12).mean() > 0.2
+    # Equal to round-off: residuals that are themselves round-off (~1e-16) differ by the order of operations.
+    np.testing.assert_allclose(scalar, matrix, rtol=1e-12, atol=1e-15)
+
+
 @pytest.mark.parametrize("method", ["dual", "enumerate"])
 def test_weakly_active_row_gives_the_slack_side_derivative(method):
     # At z* = 0 row 1 is active with lambda 1 and row 0 is active with lambda 0 (weakly active);

@@ -11,6 +11,7 @@ the scalar $v$, so they reduce to one interval. In the standard form of the QP l
 $[\psi_1, -1]\zeta \le -\psi_0$, $[-1, 0]\zeta \le -\underline v$, $[1, 0]\zeta \le \overline v$.
 """
 
+import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Bool, Float
 
@@ -180,9 +181,7 @@ def solve_scalar_slack_qp(
     # solved (psi1 = 0 below the documented threshold; [lo, up] after the relaxation rule). The
     # closed form is exact, so this only fails on overflow; it is ~50 flops per QP.
     psi1_used = jnp.where(jnp.abs(psi1) >= _PSI1_TINY, psi1, zero)
-    residual = jnp.vectorize(_standard_form_residual, signature="(),(),(),(),(),(2),(3)->()")(
-        psi0, psi1_used, l, lo, up, z, multipliers
-    )
+    residual = _standard_form_residual(psi0, psi1_used, l, lo, up, v, rho, lam_clf, lam_lo, lam_up)
     invalid = ~(
         jnp.isfinite(psi0) & jnp.isfinite(psi1) & jnp.isfinite(l) & (l > 0)
         & ~jnp.isnan(lower) & ~jnp.isnan(upper) & (lower < jnp.inf) & (upper > -jnp.inf)
@@ -217,8 +216,62 @@ def solve_scalar_slack_qp(
     )
 
 
-def _standard_form_residual(psi0, psi1, l, lo, up, z, multipliers):
-    """`scaled_kkt_residual` of the standard form (rows [CLF, lower, upper]; infinite ends absent)."""
+def _standard_form_residual(psi0, psi1, l, lo, up, v, rho, lam_clf, lam_lo, lam_up):
+    r"""`scaled_kkt_residual` of the standard form (rows [CLF, lower, upper]; infinite ends absent), in scalars.
+
+    The same terms as `scaled_kkt_residual` on $H = \mathrm{diag}(2, 2l)$, $c = 0$ and the rows
+    $[\psi_1, -1]$, $[-1, 0]$, $[1, 0]$, with the zero entries of $H$ and $A$ folded away: every
+    operation is elementwise, so under `vmap` the check fuses into the kernel that computes the
+    solution. The matrix form (stacked `H`, `A`) cost 1.6x the whole noisy QP-ARCLF closed-loop
+    step (590 against 230 ns per member-step, 250 members, one core); this costs nothing
+    measurable. `tests/test_qp_closed_form.py` checks it equals the matrix form.
+    """
+    sg = jax.lax.stop_gradient
+    psi0, psi1, l, lo, up, v, rho, lam_clf, lam_lo, lam_up = (
+        sg(x) for x in (psi0, psi1, l, lo, up, v, rho, lam_clf, lam_lo, lam_up))
+    zero = jnp.zeros_like(v)
+    tiny = jnp.finfo(v.dtype).tiny
+    b0, b1, b2 = -psi0, -lo, up
+    m0, m1, m2 = jnp.isfinite(b0), jnp.isfinite(b1), jnp.isfinite(b2)
+    b0, b1, b2 = jnp.where(m0, b0, 0), jnp.where(m1, b1, 0), jnp.where(m2, b2, 0)
+    # Rows of absent constraints and their multipliers are zero (as `prepare_problem` leaves them).
+    a00 = jnp.where(m0, psi1, 0)
+    one0, one1, one2 = (jnp.where(m, 1.0, 0.0).astype(v.dtype) for m in (m0, m1, m2))
+    L0, L1, L2 = jnp.where(m0, lam_clf, 0), jnp.where(m1, lam_lo, 0), jnp.where(m2, lam_up, 0)
+    av, ar = jnp.abs(v), jnp.abs(rho)
+    # Stationarity g = H z + A^T lam and its scale t = |H||z| + |A|^T|lam|.
+    g0 = 2 * v + a00 * L0 - one1 * L1 + one2 * L2
+    g1 = 2 * l * rho - one0 * L0
+    t0 = jnp.maximum(2 * av + jnp.abs(a00) * jnp.abs(L0) + one1 * jnp.abs(L1) + one2 * jnp.abs(L2), tiny)
+    t1 = jnp.maximum(2 * jnp.abs(l) * ar + one0 * jnp.abs(L0), tiny)
+    zeta0 = t0 / 2
+    zeta1 = t1 / jnp.maximum(2 * jnp.abs(l), tiny)
+    # Row residuals A z - b and their scales s = |b| + |A|(|z| + zeta).
+    r0 = a00 * v - one0 * rho - b0
+    r1 = -one1 * v - b1
+    r2 = one2 * v - b2
+    s0 = jnp.maximum(jnp.abs(b0) + jnp.abs(a00) * (av + zeta0) + one0 * (ar + zeta1), tiny)
+    s1 = jnp.maximum(jnp.abs(b1) + one1 * (av + zeta0), tiny)
+    s2 = jnp.maximum(jnp.abs(b2) + one2 * (av + zeta0), tiny)
+    primal = jnp.maximum(jnp.maximum(jnp.where(m0, jnp.maximum(r0, 0) / s0, 0), jnp.where(m1, jnp.maximum(r1, 0) / s1, 0)),
+                         jnp.maximum(jnp.where(m2, jnp.maximum(r2, 0) / s2, 0), zero))
+    stat = jnp.maximum(jnp.maximum(jnp.abs(g0) / t0, jnp.abs(g1) / t1), zero)
+    share0 = jnp.abs(L0) * jnp.maximum(jnp.maximum(jnp.abs(a00) / t0, one0 / t1), zero)
+    share1 = jnp.abs(L1) * jnp.maximum(one1 / t0, zero)
+    share2 = jnp.abs(L2) * jnp.maximum(one2 / t0, zero)
+    sign = jnp.maximum(jnp.maximum(jnp.where(L0 < 0, share0, 0), jnp.where(L1 < 0, share1, 0)),
+                       jnp.maximum(jnp.where(L2 < 0, share2, 0), zero))
+    comp = jnp.maximum(
+        jnp.maximum(jnp.where(L0 > 0, jnp.minimum(share0, jnp.abs(r0) / s0), 0),
+                    jnp.where(L1 > 0, jnp.minimum(share1, jnp.abs(r1) / s1), 0)),
+        jnp.maximum(jnp.where(L2 > 0, jnp.minimum(share2, jnp.abs(r2) / s2), 0), zero))
+    out = jnp.maximum(jnp.maximum(primal, stat), jnp.maximum(sign, comp))
+    # A NaN anywhere (an overflow) must read as a failed check, never as a pass.
+    return jnp.where(jnp.isnan(out), jnp.ones_like(out), out)
+
+
+def _standard_form_residual_matrix(psi0, psi1, l, lo, up, z, multipliers):
+    """The reference: `scaled_kkt_residual` on the stacked standard form (tests only)."""
     zero, one = jnp.zeros_like(psi0), jnp.ones_like(psi0)
     H = jnp.stack([jnp.stack([2 * one, zero]), jnp.stack([zero, 2 * l])])
     A = jnp.stack([jnp.stack([psi1, -one]), jnp.stack([-one, zero]), jnp.stack([one, zero])])
