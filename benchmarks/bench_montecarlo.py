@@ -1,12 +1,14 @@
-"""Monte Carlo benchmark: 10,000 QP-ARCLF members, 30 s at 1 kHz each, on one CPU device and sharded over 4.
+"""Monte Carlo benchmark: 10,000 QP-ARCLF members, 30 s at 1 kHz each, on one pinned core and sharded over every core.
 
 Each member samples Δθ, Δb ~ U(−0.5, 0.5), x(0) ~ U(±0.1)², a rectangular push d ~ U(0, 2) N·m of 0.2 s
 starting at t ~ U(5, 25) s, and a measurement-noise seed (σ = 1e-3, `GaussianNoise`: one sample per control period,
 drawn at the sample from `fold_in(key, k)`, so no member carries a table). The run is `monte_carlo` itself, the
 call users make (chunks of 250 members per device, each one call of one compiled vmapped program); its time
-excludes compilation, which happens before `monte_carlo`'s first `progress(0, n)` report. The single-device and
-the 4-device runs are separate processes (the device count is fixed when JAX starts) and must agree to 1e-12 on
-every summary statistic.
+excludes compilation, which happens before `monte_carlo`'s first `progress(0, n)` report. The one-core run is a
+process pinned to one core with one XLA device (the per-core figure, see benchmarks/README.md); the sharded run is
+a process with one XLA device per core, unpinned (the device count is fixed when JAX starts, hence two processes).
+Their summaries must agree to 1e-12 on every statistic. Issue #20's goal: <= 60 s on one core, <= 30 s sharded over
+the 2 cores (180 s / 53 s when the issue was filed, with per-member noise tables and the old harness).
 
     python benchmarks/bench_montecarlo.py [--quick] [--out benchmarks/results/montecarlo.json]
 """
@@ -24,6 +26,8 @@ MEMBERS, T_FINAL, DT, CHUNK = 10_000, 30.0, 1e-3, 250
 
 
 def worker(members, t_final, chunk, shard):
+    if not shard and hasattr(os, "sched_setaffinity"):
+        os.sched_setaffinity(0, {max(os.sched_getaffinity(0))})  # before JAX's CPU client sizes its thread pool
     import jax
 
     jax.config.update("jax_enable_x64", True)
@@ -73,7 +77,7 @@ def worker(members, t_final, chunk, shard):
         png = (plot_histograms(outputs, out_dir / "montecarlo_histograms.png",
                                   names=["rmse", "rms_u", "peak_u", "delta_theta", "delta_b", "push"],
                                   title=f"QP-ARCLF Monte Carlo, {t_final:g} s at 1 kHz")).name
-    return {"devices": len(jax.devices()) if shard else 1, "members": members, "chunk_size": chunk, "t_final": t_final,
+    return {"devices": len(jax.devices()), "pinned_core": None if shard else max(os.sched_getaffinity(0)), "members": members, "chunk_size": chunk, "t_final": t_final,
             "sim_steps": members * steps, "compile_s": compile_s, "run_s": run_s,
             "sim_steps_per_s": members * steps / run_s, "summary": summary, "histograms": png}
 
@@ -92,7 +96,8 @@ def main():
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     runs = {}
-    for mode, count in (("single", 1), ("sharded", 4)):
+    cores = os.cpu_count() or 1
+    for mode, count in (("single", 1), ("sharded", cores)):
         env = {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={count}", "QPCLBF_OUT": str(out.parent),
                "PYTHONPATH": str(root) + os.pathsep + os.environ.get("PYTHONPATH", "")}
         cmd = [sys.executable, __file__, "--worker", mode] + (["--quick"] if args.quick else [])
@@ -106,25 +111,24 @@ def main():
     s1, s4 = runs["single"]["summary"], runs["sharded"]["summary"]
     diff = max(abs(s1[k][q] - s4[k][q]) for k in s1 for q in s1[k])
     speedup = runs["single"]["run_s"] / runs["sharded"]["run_s"]
-    cores = os.cpu_count() or 1
     report = {
         "benchmark": f"QP-ARCLF Monte Carlo: {members:,} members x {t_final:g} s at 1 kHz, monte_carlo in chunks of {chunk}",
         "sampled": ("Δθ, Δb ~ U(-0.5, 0.5); x(0) ~ U(±0.1)^2; push ~ U(0, 2) N·m for 0.2 s at t ~ U(5, 25) s; "
                     "measurement-noise seed (σ = 1e-3)"),
-        "single_device": {k: v for k, v in runs["single"].items() if k != "summary"},
-        "sharded_4_devices": {k: v for k, v in runs["sharded"].items() if k != "summary"},
+        "one_core": {k: v for k, v in runs["single"].items() if k != "summary"},
+        "sharded": {k: v for k, v in runs["sharded"].items() if k != "summary"},
         "summary": s1,
         "sharded_vs_single_max_abs_summary_diff": diff,
-        "speedup_4_devices": speedup,
-        "scaling_efficiency_per_device": speedup / 4,
-        "scaling_efficiency_per_physical_core": speedup / min(4, cores),
-        "note": f"4 XLA CPU devices on {cores} physical cores: per-device efficiency cannot exceed {min(4, cores) / 4:.2f}",
+        "speedup_sharded": speedup,
+        "scaling_efficiency_per_core": speedup / cores,
+        "goal_s": {"one_core": 60.0, "sharded": 30.0},
+        "at_issue_filing_s": {"one_device": 180.0, "sharded_4_devices": 53.0},
         "environment": {"python": platform.python_version(), "cpu_count": cores, "date": time.strftime("%Y-%m-%d"),
                         "quick": args.quick},
     }
     out.write_text(json.dumps(report, indent=1))
-    print(f"summary agreement (max abs diff): {diff:.2e}; speedup {speedup:.2f}x on 4 devices "
-          f"(efficiency {speedup / 4:.2f} per device, {speedup / min(4, cores):.2f} per physical core)")
+    print(f"summary agreement (max abs diff): {diff:.2e}; speedup {speedup:.2f}x on {cores} devices "
+          f"(efficiency {speedup / cores:.2f} per core)")
     print(f"wrote {out}")
 
 

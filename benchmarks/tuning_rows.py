@@ -52,11 +52,13 @@ def rows():
                    f"{tuning['environment']['device']}, core {g.get('core', '?')} |")
     mc = _load(RESULTS / "montecarlo.json")
     if mc:
-        s, p = mc["single_device"], mc["sharded_4_devices"]
-        out.append(f"| {mc['benchmark']} | 1 device: run {s['run_s']:.0f} s, {s['sim_steps_per_s'] / 1e6:.2f} M sim-steps/s; "
-                   f"4 devices: {p['run_s']:.0f} s, {p['sim_steps_per_s'] / 1e6:.2f} M sim-steps/s | "
-                   f"**{mc['speedup_4_devices']:.2f}×** on 4 devices "
-                   f"(efficiency {mc['scaling_efficiency_per_device']:.2f} per device, "
-                   f"{mc['scaling_efficiency_per_physical_core']:.2f} per core); summaries equal to "
+        s, p = mc["one_core"], mc["sharded"]
+        goal = mc["goal_s"]
+        before = mc["at_issue_filing_s"]
+        out.append(f"| {mc['benchmark']} | **one core**: run {s['run_s']:.0f} s, {s['sim_steps_per_s'] / 1e6:.2f} M sim-steps/s; "
+                   f"{p['devices']} devices (one per core): {p['run_s']:.0f} s, {p['sim_steps_per_s'] / 1e6:.2f} M sim-steps/s | "
+                   f"goal ≤ {goal['one_core']:.0f} s on one core, ≤ {goal['sharded']:.0f} s on {p['devices']} cores "
+                   f"(when the goal was set: {before['one_device']:.0f} s on one device, {before['sharded_4_devices']:.0f} s "
+                   f"on 4); sharded {mc['speedup_sharded']:.2f}× the one-core run; summaries equal to "
                    f"{mc['sharded_vs_single_max_abs_summary_diff']:.0e} | cpu, {mc['environment']['cpu_count']} cores |")
     return out

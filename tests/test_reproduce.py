@@ -21,7 +21,8 @@ def test_every_shipped_scenario_belongs_to_a_chapter():
 
 def test_quick_report_has_figure_table_claims_and_proposals(tmp_path, monkeypatch):
     # One real experiment end to end, plus one that fails: the failure is reported, not skipped.
-    monkeypatch.setattr(_reproduce, "available_scenarios", lambda: ["e2.1-arclf-nominal", "e2.3-arclbf-push"])
+    # The cheapest experiment with figures and claims (6 s quick; e2.1 took 24 s).
+    monkeypatch.setattr(_reproduce, "available_scenarios", lambda: ["e2.2-baseline-surface", "e2.3-arclbf-push"])
     real_run = _reproduce.run_scenario
 
     def run(scenario, folder, **kwargs):
@@ -33,14 +34,15 @@ def test_quick_report_has_figure_table_claims_and_proposals(tmp_path, monkeypatc
     report = reproduce(tmp_path, quick=True)
     text = (tmp_path / "report.md").read_text()
     rows = {e["name"]: e for e in report["experiments"]}
-    assert rows["e2.1-arclf-nominal"]["status"] == "ok" and rows["e2.3-arclbf-push"]["status"] == "failed"
+    assert rows["e2.2-baseline-surface"]["status"] == "ok" and rows["e2.3-arclbf-push"]["status"] == "failed"
     assert "injected failure" in text and "**FAILED**" in text
-    for figure in rows["e2.1-arclf-nominal"]["figures"]:
+    assert rows["e2.2-baseline-surface"]["figures"]
+    for figure in rows["e2.2-baseline-surface"]["figures"]:
         assert (tmp_path / figure).exists()
         if figure.endswith(".png"):
             assert f"]({figure})" in text
     assert "| claim | kind | verdict | detail |" in text
-    assert rows["e2.1-arclf-nominal"]["claims_held"] + rows["e2.1-arclf-nominal"]["claims_not_held"] > 0
+    assert rows["e2.2-baseline-surface"]["claims_held"] + rows["e2.2-baseline-surface"]["claims_not_held"] > 0
     assert "Values the thesis leaves unstated" in text
     assert "Quick run" in text
     assert json.loads((tmp_path / "report.json").read_text())["quick"] is True

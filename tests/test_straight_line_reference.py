@@ -10,6 +10,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from qpclbf_jax.certificates import rapid_exponential_clf
 from qpclbf_jax.controllers import QPARCLF
@@ -67,6 +68,9 @@ def test_cost_matches_the_straight_line_reference():
     assert abs(float(one) - (loop["rmse"] + 0.1 * loop["rms_u"])) <= 1e-12
 
 
+# 57 s (two reverse-mode compiles of 3 s checkpointed surfaces): slow. The fast suite keeps the cost's agreement with
+# this reference (above) and the gradient of the same surface cost against central differences (test_ch2_adaptive).
+@pytest.mark.slow
 def test_reverse_mode_gradient_matches_the_straight_line_reference():
     lib = np.asarray(jax.jit(jax.grad(library_cost))(GAINS))
     ref = np.asarray(jax.jit(jax.grad(reference_cost))(GAINS))
