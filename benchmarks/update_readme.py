@@ -207,10 +207,14 @@ def anchor_rows():
                        f"RMSu to {cb['max_abs_rms_u_diff']:.1e} | cbfpy time / library **{cb['cbfpy_over_library']['median']:.0f}×** "
                        f"({cb['cbfpy_over_library']['min']:.0f}–{cb['cbfpy_over_library']['max']:.0f} by round; in CPU time "
                        f"{cb['cbfpy_over_library_cpu']['median']:.0f}×) | cpu, core {one['core']} |")
-        chain = " → ".join(f"{s['ns_per_cell_step']['library']:.0f}" for s in one["w1"])
+        costs = [s["ns_per_cell_step"]["library"] for s in one["w1"]]
+        chain = " → ".join(f"{c:.0f}" for c in costs)
+        # A cliff is a rise of the cost per cell-step with the batch: the largest ratio of a larger batch's cost
+        # to a smaller one's (1.00× when the cost only falls). The spread (max / min) is shown beside it.
+        rise = max([costs[j] / costs[i] for i in range(len(costs)) for j in range(i + 1, len(costs))] + [1.0])
         out.append(f"| anchors: W1 cost per cell-step from {one['w1'][0]['cells']:,} to {one['w1'][-1]['cells']:,} cells | "
-                   f"{chain} ns | growth "
-                   f"{one['w1_library_cost_growth']:.2f}× (target ≤ 1.2×) | cpu, core {one['core']} |")
+                   f"{chain} ns | largest rise with the batch {rise:.2f}× (target ≤ 1.2×); spread max/min "
+                   f"{one['w1_library_cost_growth']:.2f}× | cpu, core {one['core']} |")
     two = anchors.get("two_cores")
     if two:
         for key, label in (("w1", "W1"), ("w2", "W2")):

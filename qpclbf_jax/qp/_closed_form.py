@@ -272,14 +272,11 @@ def _standard_form_residual(psi0, psi1, l, lo, up, v, rho, lam_clf, lam_lo, lam_
 
 def _standard_form_residual_matrix(psi0, psi1, l, lo, up, z, multipliers):
     """The reference: `scaled_kkt_residual` on the stacked standard form (tests only)."""
-    zero, one = jnp.zeros_like(psi0), jnp.ones_like(psi0)
-    H = jnp.stack([jnp.stack([2 * one, zero]), jnp.stack([zero, 2 * l])])
-    A = jnp.stack([jnp.stack([psi1, -one]), jnp.stack([-one, zero]), jnp.stack([one, zero])])
-    b = jnp.stack([-psi0, -lo, up])
+    H, c, A, b = scalar_slack_standard_form(psi0, psi1, l, lo, up)
     mask = jnp.isfinite(b)
     A = jnp.where(mask[:, None], A, 0)
     b = jnp.where(mask, b, 0)
-    return scaled_kkt_residual(H, jnp.zeros_like(z), A, b, mask, z, multipliers)
+    return scaled_kkt_residual(H, c, A, b, mask, z, multipliers)
 
 
 def scalar_slack_standard_form(
