@@ -77,7 +77,8 @@ def worker(members, t_final, chunk, shard):
         png = (plot_histograms(outputs, out_dir / "montecarlo_histograms.png",
                                   names=["rmse", "rms_u", "peak_u", "delta_theta", "delta_b", "push"],
                                   title=f"QP-ARCLF Monte Carlo, {t_final:g} s at 1 kHz")).name
-    return {"devices": len(jax.devices()), "pinned_core": None if shard else max(os.sched_getaffinity(0)), "members": members, "chunk_size": chunk, "t_final": t_final,
+    pinned = None if shard or not hasattr(os, "sched_getaffinity") else max(os.sched_getaffinity(0))
+    return {"devices": len(jax.devices()), "pinned_core": pinned, "members": members, "chunk_size": chunk, "t_final": t_final,
             "sim_steps": members * steps, "compile_s": compile_s, "run_s": run_s,
             "sim_steps_per_s": members * steps / run_s, "summary": summary, "histograms": png}
 

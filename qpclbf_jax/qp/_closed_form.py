@@ -222,9 +222,10 @@ def _standard_form_residual(psi0, psi1, l, lo, up, v, rho, lam_clf, lam_lo, lam_
     The same terms as `scaled_kkt_residual` on $H = \mathrm{diag}(2, 2l)$, $c = 0$ and the rows
     $[\psi_1, -1]$, $[-1, 0]$, $[1, 0]$, with the zero entries of $H$ and $A$ folded away: every
     operation is elementwise, so under `vmap` the check fuses into the kernel that computes the
-    solution. The matrix form (stacked `H`, `A`) cost 1.6x the whole noisy QP-ARCLF closed-loop
-    step (590 against 230 ns per member-step, 250 members, one core); this costs nothing
-    measurable. `tests/test_qp_closed_form.py` checks it equals the matrix form.
+    solution. Under `vmap` the matrix form (stacked `H`, `A`, `_standard_form_residual_matrix`)
+    cost 1.5x the rest of the noisy QP-ARCLF Monte Carlo step (590 against 233 ns per member-step
+    with the check removed, 250 members, one core); this form takes 255. `tests/test_qp.py`
+    checks that it equals the matrix form.
     """
     sg = jax.lax.stop_gradient
     psi0, psi1, l, lo, up, v, rho, lam_clf, lam_lo, lam_up = (
