@@ -6,18 +6,35 @@ so the run went on to completion and was committed as `complete` although the us
 load in `tests/test_results_io.py`). `sigint_latched()` installs a handler that both raises (the usual, immediate
 interrupt) and sets a latch; `raise_if_interrupted()` re-raises at the library's checkpoints — every progress message
 and chunk update, and before a result is committed — so a swallowed interrupt stops the run there.
+
+Where Python itself would swallow the exception — the handler runs inside a garbage-collector callback (JAX registers
+one) or a `__del__` — raising prints "Exception ignored in ..." with a traceback on the user's terminal and stops
+nothing (seen in CI: SIGINT landed in `jax._src.lib._xla_gc_callback`). There the handler only latches, and the next
+checkpoint raises.
 """
 
 import contextlib
+import gc
 import signal
 import threading
 
 _LATCH = threading.Event()
 
 
+def _in_unraisable_context(frame) -> bool:
+    """Whether `frame` runs inside a gc callback or a `__del__`, where a raised exception is printed and dropped."""
+    callbacks = {getattr(cb, "__code__", None) for cb in gc.callbacks}
+    while frame is not None:
+        if frame.f_code in callbacks or frame.f_code.co_name == "__del__":
+            return True
+        frame = frame.f_back
+    return False
+
+
 def _handler(signum, frame):
     _LATCH.set()
-    raise KeyboardInterrupt
+    if not _in_unraisable_context(frame):
+        raise KeyboardInterrupt
 
 
 def raise_if_interrupted() -> None:

@@ -230,6 +230,35 @@ def test_sweeps_under_an_outer_transformation_stay_in_graph():
     np.testing.assert_allclose(jax.grad(mc)(1.0), mc(1.0), rtol=1e-12)
 
 
+def test_a_ctrl_c_inside_a_gc_callback_prints_no_traceback_and_is_latched(monkeypatch):
+    # CI: SIGINT landed in JAX's gc callback; the raised KeyboardInterrupt was printed ("Exception ignored in ...",
+    # a traceback) and dropped. There the handler must only latch; the next checkpoint raises.
+    import gc
+
+    from qpclbf_jax._interrupt import raise_if_interrupted, sigint_latched
+
+    unraisable = []
+    monkeypatch.setattr(sys, "unraisablehook", unraisable.append)
+    sent = []
+
+    def callback(phase, info):  # a signal sent here is handled before the callback returns
+        if not sent:
+            sent.append(True)
+            os.kill(os.getpid(), signal.SIGINT)
+            for _ in range(1000):  # bytecode: the eval loop runs the pending handler here
+                pass
+
+    with sigint_latched():
+        gc.callbacks.append(callback)
+        try:
+            gc.collect()
+        finally:
+            gc.callbacks.remove(callback)
+        assert sent and not unraisable, [u.exc_value for u in unraisable]
+        with pytest.raises(KeyboardInterrupt):
+            raise_if_interrupted()
+
+
 def test_a_swallowed_ctrl_c_still_stops_the_run_at_the_next_checkpoint(tmp_path):
     # XLA compiling a large program can receive the KeyboardInterrupt of a SIGINT and clear it; the run then went on
     # and was committed as complete. The latch re-raises at the next progress message and before the commit.
