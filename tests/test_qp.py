@@ -951,6 +951,43 @@ def test_closed_form_scalar_residual_equals_matrix_form():
     np.testing.assert_allclose(scalar, matrix, rtol=1e-12, atol=1e-15)
 
 
+@pytest.mark.parametrize("n,k", [(1, 2), (2, 4), (3, 5), (4, 8)])
+def test_entrywise_kkt_residual_equals_the_stacked_form(n, k):
+    # `kkt_residual_of_entries` (the closed form's status check, elementwise so it fuses under vmap) must
+    # equal `scaled_kkt_residual` on the stacked matrices at KKT points and away from them: points built to satisfy the KKT conditions (a random
+    # active set, tight rows with positive multipliers, c from stationarity), 70 % of them moved by relative
+    # amounts from 1e-14 to 10 with some multipliers' signs flipped, masked rows, magnitudes 1e-8 to 1e8.
+    from qpclbf_jax.qp._kkt import kkt_residual_of_entries, scaled_kkt_residual
+
+    def entrywise(H, c, A, b, mask, z, lam):
+        return kkt_residual_of_entries([list(row) for row in H], list(c), [list(row) for row in A],
+                                       list(b), list(mask), list(z), list(lam))
+
+    rng = np.random.default_rng(11 + n)
+    m = 2000
+    scale = lambda *shape: 10.0 ** rng.uniform(-8, 8, shape)
+    L = rng.normal(size=(m, n, n))
+    H = (L @ np.swapaxes(L, 1, 2) + 0.1 * np.eye(n)) * scale(m, 1, 1)
+    A = rng.normal(size=(m, k, n)) * scale(m, k, 1)
+    exists = rng.random((m, k)) < 0.8
+    active = exists & (rng.random((m, k)) < 0.5)
+    z = rng.normal(size=(m, n)) * scale(m, 1)
+    lam = np.where(active, np.abs(rng.normal(size=(m, k))) * scale(m, k), 0.0)
+    Az = np.einsum("mkn,mn->mk", A, z)
+    b = np.where(active, Az, Az + np.abs(rng.normal(size=(m, k))) * np.abs(Az))
+    c = -np.einsum("mij,mj->mi", H, z) - np.einsum("mkn,mk->mn", A, lam)
+    A, b = np.where(exists[..., None], A, 0), np.where(exists, b, 0)
+    moved = rng.random((m, 1)) < 0.7
+    move = lambda a: a * (1 + moved * rng.normal(size=a.shape) * 10.0 ** rng.uniform(-14, 1, a.shape))
+    z, lam = move(z), move(lam)
+    lam[moved & (rng.random((m, k)) < 0.1)] *= -1
+    entries = np.asarray(jax.jit(jax.vmap(entrywise))(H, c, A, b, exists, z, lam))
+    stacked = np.asarray(jax.jit(jax.vmap(scaled_kkt_residual))(H, c, A, b, exists, z, lam))
+    assert np.all(np.isfinite(entries))
+    assert (stacked > 1e-6).mean() > 0.2 and (stacked < 1e-12).mean() > 0.2  # both sides of the `solved` tolerance
+    np.testing.assert_allclose(entries, stacked, rtol=1e-12, atol=1e-15)
+
+
 @pytest.mark.parametrize("method", ["dual", "enumerate"])
 def test_weakly_active_row_gives_the_slack_side_derivative(method):
     # At z* = 0 row 1 is active with lambda 1 and row 0 is active with lambda 0 (weakly active);

@@ -16,7 +16,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Bool, Float
 
 from ._base import QPSolution, QPStatus
-from ._kkt import kkt_rtol, scaled_kkt_residual
+from ._kkt import kkt_residual_of_entries, kkt_rtol, scaled_kkt_residual
 
 _PSI1_TINY = 1e-12
 
@@ -217,58 +217,27 @@ def solve_scalar_slack_qp(
 
 
 def _standard_form_residual(psi0, psi1, l, lo, up, v, rho, lam_clf, lam_lo, lam_up):
-    r"""`scaled_kkt_residual` of the standard form (rows [CLF, lower, upper]; infinite ends absent), in scalars.
+    r"""`scaled_kkt_residual` of the standard form (rows [CLF, lower, upper]; infinite ends absent), on its entries.
 
-    The same terms as `scaled_kkt_residual` on $H = \mathrm{diag}(2, 2l)$, $c = 0$ and the rows
-    $[\psi_1, -1]$, $[-1, 0]$, $[1, 0]$, with the zero entries of $H$ and $A$ folded away: every
-    operation is elementwise, so under `vmap` the check fuses into the kernel that computes the
-    solution. Under `vmap` the matrix form (stacked `H`, `A`, `_standard_form_residual_matrix`)
-    cost 1.5x the rest of the noisy QP-ARCLF Monte Carlo step (590 against 233 ns per member-step
-    with the check removed, 250 members, one core); this form takes 255. `tests/test_qp.py`
-    checks that it equals the matrix form.
+    $H = \mathrm{diag}(2, 2l)$, $c = 0$ and the rows $[\psi_1, -1]$, $[-1, 0]$, $[1, 0]$, with the
+    zero entries passed as structural zeros to `kkt_residual_of_entries`: every operation is
+    elementwise, so under `vmap` the check fuses into the kernel that computes the solution. The
+    matrix form on stacked `H`, `A` (`_standard_form_residual_matrix`) cost 1.5x the rest of the
+    noisy QP-ARCLF Monte Carlo step (590 against 233 ns per member-step with the check removed,
+    250 members, one core); the entry form takes 255. `tests/test_qp.py` checks that they agree.
     """
     sg = jax.lax.stop_gradient
     psi0, psi1, l, lo, up, v, rho, lam_clf, lam_lo, lam_up = (
         sg(x) for x in (psi0, psi1, l, lo, up, v, rho, lam_clf, lam_lo, lam_up))
-    zero = jnp.zeros_like(v)
-    tiny = jnp.finfo(v.dtype).tiny
-    b0, b1, b2 = -psi0, -lo, up
-    m0, m1, m2 = jnp.isfinite(b0), jnp.isfinite(b1), jnp.isfinite(b2)
-    b0, b1, b2 = jnp.where(m0, b0, 0), jnp.where(m1, b1, 0), jnp.where(m2, b2, 0)
-    # Rows of absent constraints and their multipliers are zero (as `prepare_problem` leaves them).
-    a00 = jnp.where(m0, psi1, 0)
-    one0, one1, one2 = (jnp.where(m, 1.0, 0.0).astype(v.dtype) for m in (m0, m1, m2))
-    L0, L1, L2 = jnp.where(m0, lam_clf, 0), jnp.where(m1, lam_lo, 0), jnp.where(m2, lam_up, 0)
-    av, ar = jnp.abs(v), jnp.abs(rho)
-    # Stationarity g = H z + A^T lam and its scale t = |H||z| + |A|^T|lam|.
-    g0 = 2 * v + a00 * L0 - one1 * L1 + one2 * L2
-    g1 = 2 * l * rho - one0 * L0
-    t0 = jnp.maximum(2 * av + jnp.abs(a00) * jnp.abs(L0) + one1 * jnp.abs(L1) + one2 * jnp.abs(L2), tiny)
-    t1 = jnp.maximum(2 * jnp.abs(l) * ar + one0 * jnp.abs(L0), tiny)
-    zeta0 = t0 / 2
-    zeta1 = t1 / jnp.maximum(2 * jnp.abs(l), tiny)
-    # Row residuals A z - b and their scales s = |b| + |A|(|z| + zeta).
-    r0 = a00 * v - one0 * rho - b0
-    r1 = -one1 * v - b1
-    r2 = one2 * v - b2
-    s0 = jnp.maximum(jnp.abs(b0) + jnp.abs(a00) * (av + zeta0) + one0 * (ar + zeta1), tiny)
-    s1 = jnp.maximum(jnp.abs(b1) + one1 * (av + zeta0), tiny)
-    s2 = jnp.maximum(jnp.abs(b2) + one2 * (av + zeta0), tiny)
-    primal = jnp.maximum(jnp.maximum(jnp.where(m0, jnp.maximum(r0, 0) / s0, 0), jnp.where(m1, jnp.maximum(r1, 0) / s1, 0)),
-                         jnp.maximum(jnp.where(m2, jnp.maximum(r2, 0) / s2, 0), zero))
-    stat = jnp.maximum(jnp.maximum(jnp.abs(g0) / t0, jnp.abs(g1) / t1), zero)
-    share0 = jnp.abs(L0) * jnp.maximum(jnp.maximum(jnp.abs(a00) / t0, one0 / t1), zero)
-    share1 = jnp.abs(L1) * jnp.maximum(one1 / t0, zero)
-    share2 = jnp.abs(L2) * jnp.maximum(one2 / t0, zero)
-    sign = jnp.maximum(jnp.maximum(jnp.where(L0 < 0, share0, 0), jnp.where(L1 < 0, share1, 0)),
-                       jnp.maximum(jnp.where(L2 < 0, share2, 0), zero))
-    comp = jnp.maximum(
-        jnp.maximum(jnp.where(L0 > 0, jnp.minimum(share0, jnp.abs(r0) / s0), 0),
-                    jnp.where(L1 > 0, jnp.minimum(share1, jnp.abs(r1) / s1), 0)),
-        jnp.maximum(jnp.where(L2 > 0, jnp.minimum(share2, jnp.abs(r2) / s2), 0), zero))
-    out = jnp.maximum(jnp.maximum(primal, stat), jnp.maximum(sign, comp))
-    # A NaN anywhere (an overflow) must read as a failed check, never as a pass.
-    return jnp.where(jnp.isnan(out), jnp.ones_like(out), out)
+    b = [-psi0, -lo, up]
+    mask = [jnp.isfinite(x) for x in b]
+    # Rows of absent constraints are zero (as `prepare_problem` leaves them).
+    b = [jnp.where(m, x, 0) for m, x in zip(mask, b)]
+    one = [jnp.where(m, 1.0, 0.0).astype(v.dtype) for m in mask]
+    two = jnp.asarray(2, v.dtype)
+    H = [[two, None], [None, 2 * l]]
+    A = [[jnp.where(mask[0], psi1, 0), -one[0]], [-one[1], None], [one[2], None]]
+    return kkt_residual_of_entries(H, [None, None], A, b, mask, [v, rho], [lam_clf, lam_lo, lam_up])
 
 
 def _standard_form_residual_matrix(psi0, psi1, l, lo, up, z, multipliers):

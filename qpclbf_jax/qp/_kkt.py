@@ -16,6 +16,8 @@ GPU is much faster than a batched LAPACK/cuSOLVER call per tiny matrix, and each
 plainly differentiable.
 """
 
+import functools
+
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
@@ -289,7 +291,9 @@ def scaled_kkt_residual(
       matters sits on a tight row.
 
     Masked rows must hold $A_i = 0$, $b_i = 0$ (as `prepare_problem` leaves them). Vectorised
-    arithmetic on the tiny problem, $O(n^2 + nk)$; it is a status test, not differentiated.
+    arithmetic on the tiny problem, $O(n^2 + nk)$; it is a status test, not differentiated. Where the
+    problem's entries are scalars with structural zeros (the closed form), `kkt_residual_of_entries`
+    computes the same residual elementwise.
     """
     sg = jax.lax.stop_gradient
     H, c, A, b, z, lam = (sg(x) for x in (H, c, A, b, z, lam))
@@ -309,6 +313,66 @@ def scaled_kkt_residual(
     share = jnp.abs(lam) * max_last(absA / t[None, :], zero)
     sign = max_last(jnp.where(lam < 0, share, 0), zero)
     comp = max_last(jnp.where(lam > 0, jnp.minimum(share, jnp.abs(res) / s), 0), zero)
+    out = jnp.maximum(jnp.maximum(primal, stat), jnp.maximum(sign, comp))
+    # A NaN anywhere (an overflow) must read as a failed check, never as a pass.
+    return jnp.where(jnp.isnan(out), jnp.ones_like(out), out)
+
+
+def _sum(terms):
+    """Left-to-right sum of the terms that are not `None` (a structural zero); `None` when all are."""
+    terms = [t for t in terms if t is not None]
+    return functools.reduce(jnp.add, terms) if terms else None
+
+
+def _times(a, x):
+    """$a x$, or `None` (a structural zero) when the entry `a` is `None`."""
+    return None if a is None else a * x
+
+
+def kkt_residual_of_entries(H, c, A, b, mask, z, lam) -> Array:
+    r"""`scaled_kkt_residual` on the entries of the problem: nested lists of scalars (batch arrays).
+
+    `H[i][j]`, `c[j]`, `A[i][j]` may be `None` for an entry that is zero by the problem's structure
+    (the term is then left out, not multiplied by 0). Every operation is elementwise on the
+    entries, with no stacked intermediate: under `vmap` the stacked form of the closed form's
+    problem (products and maxima over `(batch, 3, 2)` arrays) became layout-changing kernels of its
+    own and XLA copied its producers into them, 1.5x the rest of the Monte Carlo step. The sums run
+    in the order of `scaled_kkt_residual` (`tests/test_qp.py` checks that the two agree). For the
+    general solver the stacked form is the faster one: on `ActiveSetQP` batches of 10^4 the entry
+    form, with or without a batch-last vmap rule, took 1.15-1.3x the time at 2x4 and 3x5.
+    """
+    sg = jax.lax.stop_gradient
+    leaf = lambda x: None if x is None else sg(jnp.asarray(x))
+    H = [[leaf(h) for h in row] for row in H]
+    A = [[leaf(a) for a in row] for row in A]
+    c, b, z, lam = ([leaf(x) for x in v] for v in (c, b, z, lam))
+    n, k = len(z), len(b)
+    dtype = z[0].dtype
+    zero = jnp.zeros(z[0].shape, dtype)
+    tiny = jnp.finfo(dtype).tiny
+    orzero = lambda x: zero if x is None else x
+    lam = [jnp.where(mask[i], lam[i], 0) for i in range(k)]
+    absz, abslam = [jnp.abs(x) for x in z], [jnp.abs(x) for x in lam]
+    absH = [[None if h is None else jnp.abs(h) for h in row] for row in H]
+    absA = [[None if a is None else jnp.abs(a) for a in row] for row in A]
+    absc = [None if x is None else jnp.abs(x) for x in c]
+    # Stationarity g = Hz + c + A^T lam and its scale t = |H||z| + |c| + |A|^T|lam|.
+    g = [orzero(_sum([_sum([_times(H[j][p], z[p]) for p in range(n)]), c[j],
+                      _sum([_times(A[i][j], lam[i]) for i in range(k)])])) for j in range(n)]
+    t = [jnp.maximum(orzero(_sum([_sum([_times(absH[j][p], absz[p]) for p in range(n)]), absc[j],
+                                  _sum([_times(absA[i][j], abslam[i]) for i in range(k)])])), tiny)
+         for j in range(n)]
+    zeta = [t[j] / jnp.maximum(orzero(absH[j][j]), tiny) for j in range(n)]
+    # Row residuals Az - b and their scales s = |b| + |A|(|z| + zeta).
+    res = [orzero(_sum([_times(A[i][j], z[j]) for j in range(n)])) - b[i] for i in range(k)]
+    s = [jnp.maximum(jnp.abs(b[i]) + orzero(_sum([_times(absA[i][j], absz[j] + zeta[j]) for j in range(n)])), tiny)
+         for i in range(k)]
+    chain = lambda xs: functools.reduce(jnp.maximum, xs, zero)
+    primal = chain(jnp.where(mask[i], jnp.maximum(res[i], 0) / s[i], 0) for i in range(k))
+    stat = chain(jnp.abs(g[j]) / t[j] for j in range(n))
+    share = [abslam[i] * chain(absA[i][j] / t[j] for j in range(n) if absA[i][j] is not None) for i in range(k)]
+    sign = chain(jnp.where(lam[i] < 0, share[i], 0) for i in range(k))
+    comp = chain(jnp.where(lam[i] > 0, jnp.minimum(share[i], jnp.abs(res[i]) / s[i]), 0) for i in range(k))
     out = jnp.maximum(jnp.maximum(primal, stat), jnp.maximum(sign, comp))
     # A NaN anywhere (an overflow) must read as a failed check, never as a pass.
     return jnp.where(jnp.isnan(out), jnp.ones_like(out), out)
