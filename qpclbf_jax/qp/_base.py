@@ -225,6 +225,42 @@ def power_of_two(e: Array, dtype) -> Array:
     return jax.lax.bitcast_convert_type((e.astype(bits) + bias) << mant, dtype)
 
 
+def _float_bits(dtype):
+    """(integer type of the same width, mantissa bits, exponent bias) of a float dtype."""
+    info = jnp.finfo(dtype)
+    return (jnp.int64, 52, 1023) if info.bits == 64 else (jnp.int32, 23, 127)
+
+
+def frexp_exponent(x: Array) -> Array:
+    r"""The exponent of `jnp.frexp` for finite $x \ge 0$ ($x = m 2^e$, $m \in [\tfrac12, 1)$; $e = 0$ at $x = 0$), from the bits.
+
+    Three integer operations on a normal number (a subnormal is first brought into the normal range
+    by an exact power of two). `jnp.frexp` handles the signs, infinities and NaNs as well, about 25
+    operations; under `vmap` XLA copies the row scales of `EquilibratedRows` into every kernel that
+    reads them, so their length counts several times over.
+    """
+    ibits, mant, bias = _float_bits(x.dtype)
+    tiny = jnp.finfo(x.dtype).tiny
+    sub = x < tiny
+    xn = jnp.where(sub, x * power_of_two(jnp.asarray(mant, jnp.int32), x.dtype), x)
+    e = (jax.lax.bitcast_convert_type(xn, ibits) >> mant) - (bias - 1)
+    e = e - jnp.where(sub, mant, 0)
+    return jnp.where(x == 0, 0, e).astype(jnp.int32)
+
+
+def round_log2_exponent(x: Array) -> Array:
+    r"""$k$ with $x\,2^{-k} \in [2^{-1/2}, 2^{1/2})$ for a finite normal $x > 0$ ($\sqrt{\tfrac12}$ as rounded), from the bits.
+
+    The same as `e - (m < sqrt(0.5))` with `m, e = jnp.frexp(x)`: the IEEE exponent, plus one when the
+    significand is at least that of $\sqrt 2$ (positive floats order as their bit patterns).
+    """
+    ibits, mant, bias = _float_bits(x.dtype)
+    bits = jax.lax.bitcast_convert_type(x, ibits)
+    low = (1 << mant) - 1
+    sqrt2 = int(np.asarray(np.sqrt(np.asarray(2.0, x.dtype)), x.dtype).view(np.int64 if mant == 52 else np.int32)) & low
+    return ((bits >> mant) - bias + ((bits & low) >= sqrt2).astype(ibits)).astype(jnp.int32)
+
+
 class EquilibratedRows:
     r"""The rows scaled by powers of two: $\tilde a_i = 2^{-k_i} a_i$, $\tilde b_i = 2^{-k_i} b_i$, $k_i = \mathrm{round}(\log_2 \lVert a_i\rVert)$.
 
@@ -265,18 +301,23 @@ class EquilibratedRows:
         amax = max_last(jnp.abs(A0), 0)
         scaled = mask & (amax > 0) & jnp.isfinite(amax)
         lo, hi = 1 - info.maxexp, -info.minexp  # 2^{-e} is a normal number for e in [lo, hi]
-        _, e_max = jnp.frexp(jnp.where(scaled, amax, 1))
+        e_max = frexp_exponent(jnp.where(scaled, amax, 1))
         e_max = jnp.clip(e_max, lo, hi)
         An = A0 * power_of_two(-e_max, dtype)[:, None]
         sq = functools.reduce(jnp.add, [An[:, j] * An[:, j] for j in range(A.shape[1])])
-        m, e = jnp.frexp(jnp.sqrt(sq))
-        k = e_max + e - (m < jnp.sqrt(jnp.asarray(0.5, dtype))).astype(e.dtype)
+        # The largest entry of An is in [1/2, 1), so sq is in [1/4, n): the norm is a normal number.
+        k = e_max + round_log2_exponent(jnp.sqrt(jnp.where(scaled, sq, 1)))
         # |b_i| 2^{-k_i} below 2^{maxexp-2}: never an overflow made by the scaling itself.
-        _, e_b = jnp.frexp(jnp.where(scaled, jnp.abs(b0), 0))
+        e_b = frexp_exponent(jnp.where(scaled, jnp.abs(b0), 0))
         k = jnp.maximum(k, e_b - (info.maxexp - 2))
         k = jnp.where(scaled, jnp.clip(k, lo, hi), 0)
         self.k = k
-        self.f = power_of_two(-k, dtype)  # 2^{-k_i}
+        # 2^{-k_i} = 2 / 2^{k_i+1} (exact; 2^{k_i+1} is normal for k_i in [lo, hi], 2^{k_i} may not be). XLA copies
+        # cheap elementwise producers into each kernel that reads them, and under vmap the scales are read by
+        # most kernels of the solve; it does not copy a division (or a square root), so written as one the
+        # scales are computed once: with f = power_of_two(-k) the vmapped solve took 1.15-1.35x longer at 1x2
+        # and 2x4 (and 1.1-1.2x without the square root above).
+        self.f = 2 / power_of_two(k + 1, dtype)
         self.A_s = A * self.f[:, None]
         self.b_s = b * self.f
         cap = (3 * (info.maxexp - 1)) // 4
