@@ -678,6 +678,31 @@ def test_closed_form_gradients():
 # ------------------------------------------------------------------------- property-based (KKT)
 
 
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_row_exponents_from_the_bits_match_frexp(dtype):
+    # EquilibratedRows reads exponents off the bits (jnp.frexp is ~25 operations, copied by XLA into every reader).
+    from qpclbf_jax.qp._base import EquilibratedRows, frexp_exponent, round_log2_exponent
+
+    info = np.finfo(dtype)
+    rng = np.random.default_rng(3)
+    x = np.concatenate([10.0 ** rng.uniform(np.log10(info.tiny), np.log10(info.max), 20000), [0.0, info.tiny, info.max]])
+    sqrt2 = np.sqrt(dtype(2))
+    x = np.concatenate([x, [np.nextafter(sqrt2, dtype(0)), sqrt2, np.nextafter(sqrt2, dtype(2))]]).astype(dtype)
+    m, e = np.frexp(x)
+    np.testing.assert_array_equal(np.asarray(jax.jit(frexp_exponent)(jnp.asarray(x))), e)
+    normal = x >= info.tiny
+    k = np.asarray(jax.jit(round_log2_exponent)(jnp.asarray(x[normal])))
+    np.testing.assert_array_equal(k, (e - (m < np.sqrt(dtype(0.5))))[normal])
+    # The scales are exact powers of two that bring each row's norm into [2^-1/2, 2^1/2), from 1e-30 to 1e30.
+    A = (rng.normal(size=(500, 4, 3)) * 10.0 ** rng.uniform(-30, 30, (500, 4, 1))).astype(dtype)
+    b = rng.normal(size=(500, 4)).astype(dtype)
+    rows = jax.jit(jax.vmap(lambda A, b: EquilibratedRows(A, b, jnp.ones(4, bool)).f))(A, b)
+    f = np.asarray(rows).astype(np.float64)
+    np.testing.assert_array_equal(np.frexp(f)[0], 0.5)
+    norm = np.linalg.norm(A.astype(np.float64), axis=-1) * f
+    assert (norm >= np.sqrt(0.5) * (1 - 1e-6)).all() and (norm < np.sqrt(2) * (1 + 1e-6)).all()
+
+
 @jax.jit
 def _solve_35(H, c, A, b, mask):
     return qp.ActiveSetQP().solve(H, c, A, b, mask)
