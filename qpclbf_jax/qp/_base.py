@@ -227,8 +227,7 @@ def power_of_two(e: Array, dtype) -> Array:
 
 def _float_bits(dtype):
     """(integer type of the same width, mantissa bits, exponent bias) of a float dtype."""
-    info = jnp.finfo(dtype)
-    return (jnp.int64, 52, 1023) if info.bits == 64 else (jnp.int32, 23, 127)
+    return (jnp.int64, 52, 1023) if jnp.finfo(dtype).bits == 64 else (jnp.int32, 23, 127)
 
 
 def frexp_exponent(x: Array) -> Array:
@@ -257,7 +256,7 @@ def round_log2_exponent(x: Array) -> Array:
     ibits, mant, bias = _float_bits(x.dtype)
     bits = jax.lax.bitcast_convert_type(x, ibits)
     low = (1 << mant) - 1
-    sqrt2 = int(np.asarray(np.sqrt(np.asarray(2.0, x.dtype)), x.dtype).view(np.int64 if mant == 52 else np.int32)) & low
+    sqrt2 = int(np.sqrt(np.array(2.0, x.dtype)).view(np.dtype(ibits))) & low
     return ((bits >> mant) - bias + ((bits & low) >= sqrt2).astype(ibits)).astype(jnp.int32)
 
 
@@ -314,9 +313,8 @@ class EquilibratedRows:
         self.k = k
         # 2^{-k_i} = 2 / 2^{k_i+1} (exact; 2^{k_i+1} is normal for k_i in [lo, hi], 2^{k_i} may not be). XLA copies
         # cheap elementwise producers into each kernel that reads them, and under vmap the scales are read by
-        # most kernels of the solve; it does not copy a division (or a square root), so written as one the
-        # scales are computed once: with f = power_of_two(-k) the vmapped solve took 1.15-1.35x longer at 1x2
-        # and 2x4 (and 1.1-1.2x without the square root above).
+        # most kernels of the solve; it does not copy a division, so written as one the scales are computed
+        # once: with f = power_of_two(-k) the vmapped solve took 1.15-1.35x longer at 1x2 and 2x4.
         self.f = 2 / power_of_two(k + 1, dtype)
         self.A_s = A * self.f[:, None]
         self.b_s = b * self.f

@@ -224,7 +224,8 @@ def _standard_form_residual(psi0, psi1, l, lo, up, v, rho, lam_clf, lam_lo, lam_
     elementwise, so under `vmap` the check fuses into the kernel that computes the solution. The
     matrix form on stacked `H`, `A` (`_standard_form_residual_matrix`) cost 1.5x the rest of the
     noisy QP-ARCLF Monte Carlo step (590 against 233 ns per member-step with the check removed,
-    250 members, one core); the entry form takes 255. `tests/test_qp.py` checks that they agree.
+    250 members, one core); the entry form takes 255, and this adapter the same as the hand-folded
+    form it replaced (0.99x, interleaved). `tests/test_qp.py` checks that the two forms agree.
     """
     sg = jax.lax.stop_gradient
     psi0, psi1, l, lo, up, v, rho, lam_clf, lam_lo, lam_up = (
